@@ -1,0 +1,248 @@
+"""Planar obstacle geometry: oriented boxes, signed distances and disc overlaps.
+
+Obstacles are rectangles in the plane (the paper's Example B uses two), described by a
+:class:`Boxes` collection of ``K`` oriented boxes. Everything is vectorised: point arrays of
+any leading shape ``(..., 2)`` are tested against all ``K`` boxes at once and give ``(..., K)``
+results. An empty collection (``K = 0``) is valid and means "no obstacles".
+
+Conventions
+-----------
+* Lengths in metres, angles in radians, world frame x/y.
+* A box ``k`` has centre ``centres[k]``, half extents ``half_extents[k] = (hx, hy)`` along its
+  own axes, and ``yaw[k]``, the angle from the world x axis to the box's x axis
+  (counter-clockwise positive).
+* Signed distance: positive outside (Euclidean distance to the boundary), negative inside
+  (minus the distance to the nearest side), zero on the boundary.
+* A disc of radius ``r`` at ``p`` *overlaps* a box when ``signed_distance(p) < r``; touching
+  (equality) is not an overlap.
+
+Formation-transform detection (:func:`detect_obstacles`, :func:`predict_detections`) lives here
+too: it needs only node positions of a structure, which it gets through :class:`FormationLike`
+(so this module imports nothing else from the package).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+__all__ = [
+    "Boxes",
+    "FormationLike",
+    "box_signed_distance",
+    "detect_obstacles",
+    "disc_overlaps_box",
+    "points_near_boxes",
+    "predict_detections",
+]
+
+
+class FormationLike(Protocol):
+    """What detection needs of a structure (e.g. :class:`~.virtual_structure.VirtualStructure`):
+    ``n`` nodes, nominal rate ``v_s`` (1/s) and ``positions(sigma (..., n), scale) -> (..., n, 2)``.
+    """
+
+    n: int
+    v_s: float
+
+    def positions(self, sigma, scale=1.0) -> np.ndarray: ...
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=float)
+    if p.ndim < 1 or p.shape[-1] != 2:
+        raise ValueError(f"points must have shape (..., 2), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points must be finite")
+    return p
+
+
+@dataclass(frozen=True, eq=False)
+class Boxes:
+    """A collection of K oriented rectangles (read-only arrays).
+
+    Parameters
+    ----------
+    centres : array_like, shape (K, 2)
+        Box centres, m.
+    half_extents : array_like, shape (K, 2)
+        Half side lengths (hx, hy) along the box's own axes, m; strictly positive.
+    yaw : array_like, shape (K,), optional
+        Box orientation, rad (default 0: axis-aligned).
+
+    Raises
+    ------
+    ValueError
+        On wrong shapes, non-finite values or non-positive half extents.
+    """
+
+    centres: np.ndarray
+    half_extents: np.ndarray
+    yaw: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        c = np.array(self.centres, dtype=float)
+        h = np.array(self.half_extents, dtype=float)
+        c = np.zeros((0, 2)) if c.size == 0 else c
+        h = np.zeros((0, 2)) if h.size == 0 else h
+        if c.ndim != 2 or c.shape[1] != 2:
+            raise ValueError(f"centres must have shape (K, 2), got {np.shape(self.centres)}")
+        if h.shape != c.shape:
+            raise ValueError(
+                f"half_extents must have the shape of centres {c.shape}, got {h.shape}"
+            )
+        yaw = np.zeros(len(c)) if self.yaw is None else np.array(self.yaw, dtype=float).ravel()
+        if yaw.shape != (len(c),):
+            raise ValueError(f"yaw must have shape ({len(c)},), got {np.shape(self.yaw)}")
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(h)) and np.all(np.isfinite(yaw))):
+            raise ValueError("box centres, half extents and yaw must be finite")
+        if np.any(h <= 0.0):
+            raise ValueError("box half extents must be strictly positive")
+        for name, arr in (("centres", c), ("half_extents", h), ("yaw", yaw)):
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def empty(cls) -> Boxes:
+        """A collection with no boxes."""
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    def corners(self) -> np.ndarray:
+        """Box corners, shape (K, 4, 2), counter-clockwise starting at (+hx, +hy) local."""
+        signs = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+        local = signs[None, :, :] * self.half_extents[:, None, :]
+        c, s = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
+        x = c * local[..., 0] - s * local[..., 1]
+        y = s * local[..., 0] + c * local[..., 1]
+        return self.centres[:, None, :] + np.stack([x, y], axis=-1)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance from points to every box.
+
+        Parameters
+        ----------
+        points : array_like, shape (..., 2)
+            Query points, m.
+
+        Returns
+        -------
+        ndarray, shape (..., K)
+            Signed distance, m (positive outside, negative inside).
+        """
+        p = _as_points(points)
+        rel = p[..., None, :] - self.centres  # (..., K, 2)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        lx = c * rel[..., 0] + s * rel[..., 1]  # world -> box frame, R(-yaw)
+        ly = -s * rel[..., 0] + c * rel[..., 1]
+        dx = np.abs(lx) - self.half_extents[:, 0]
+        dy = np.abs(ly) - self.half_extents[:, 1]
+        outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
+        inside = np.minimum(np.maximum(dx, dy), 0.0)
+        return outside + inside
+
+    def disc_overlaps(self, centres: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
+        """Whether discs overlap each box.
+
+        Parameters
+        ----------
+        centres : array_like, shape (..., 2)
+            Disc centres, m.
+        radius : float or array_like broadcastable to (...,)
+            Disc radii, m (non-negative).
+
+        Returns
+        -------
+        ndarray of bool, shape (..., K)
+            ``signed_distance < radius``.
+        """
+        r = np.asarray(radius, dtype=float)
+        if not np.all(np.isfinite(r)) or np.any(r < 0.0):
+            raise ValueError("disc radius must be finite and non-negative")
+        return self.signed_distance(centres) < r[..., None]
+
+
+def box_signed_distance(
+    points: np.ndarray, centres: np.ndarray, half_extents: np.ndarray, yaw: np.ndarray | None = None
+) -> np.ndarray:
+    """Signed distance from points (..., 2) to K oriented boxes; returns (..., K), m.
+
+    Functional form of :meth:`Boxes.signed_distance`.
+    """
+    return Boxes(centres, half_extents, yaw).signed_distance(points)
+
+
+def disc_overlaps_box(
+    centre: np.ndarray,
+    radius: float | np.ndarray,
+    centres: np.ndarray,
+    half_extents: np.ndarray,
+    yaw: np.ndarray | None = None,
+) -> np.ndarray:
+    """Whether discs (centre (..., 2), radius, m) overlap K boxes; returns bool (..., K).
+
+    Functional form of :meth:`Boxes.disc_overlaps`.
+    """
+    return Boxes(centres, half_extents, yaw).disc_overlaps(centre, radius)
+
+
+def points_near_boxes(points: np.ndarray, boxes: Boxes, distance: float) -> np.ndarray:
+    """Whether any box comes within ``distance`` of each point.
+
+    Parameters
+    ----------
+    points : array_like, shape (..., 2)
+        Query points, m.
+    boxes : Boxes
+        Obstacles (may be empty).
+    distance : float
+        Range, m (non-negative). A box counts when its signed distance is ``<= distance``.
+
+    Returns
+    -------
+    ndarray of bool, shape (...,)
+    """
+    if not np.isfinite(distance) or distance < 0.0:
+        raise ValueError(f"distance must be finite and non-negative, got {distance}")
+    return np.any(boxes.signed_distance(points) <= distance, axis=-1)
+
+
+def predict_detections(structure: FormationLike, sigma, boxes: Boxes, detection_range: float,
+                       T: float, horizon: int = 1, lookahead_steps: int = 0, scale=None
+                       ) -> np.ndarray:
+    """Detection flags ``near_{k+j}``, j = 0 .. horizon-1, assuming sigma advances at v_s.
+
+    ``near_j`` is true when any box comes within ``detection_range`` (m) of any node of the
+    *untransformed* formation (``scale``, default ``Y = I``; pass ``ft.base_scale`` for a != 1)
+    at sigmas ``sigma + (j + m) T v_s`` for m = 0 .. lookahead_steps. Detection uses the nodes,
+    not the formation's footprint: the transform exists to pull the bases in past obstacles
+    flanking the path, so ``detection_range`` should cover a base's radius plus a margin; an
+    obstacle inside the footprint is a planning failure that shrinking cannot fix.
+
+    Returns
+    -------
+    ndarray of bool, shape (horizon,)
+    """
+    if int(horizon) != horizon or horizon < 1 or int(lookahead_steps) != lookahead_steps \
+            or lookahead_steps < 0:
+        raise ValueError("horizon must be >= 1 and lookahead_steps >= 0 (integers)")
+    s0 = np.broadcast_to(np.asarray(sigma, dtype=float), (structure.n,))
+    if not (np.isfinite(T) and T > 0.0):
+        raise ValueError(f"T must be finite and positive, got {T}")
+    m = int(horizon) + int(lookahead_steps)
+    sig = s0[None, :] + np.arange(m)[:, None] * (T * structure.v_s)
+    pts = structure.positions(sig, scale=1.0 if scale is None else scale)  # (m, n, 2)
+    hit = np.any(points_near_boxes(pts, boxes, detection_range), axis=-1)  # (m,)
+    w = int(lookahead_steps) + 1
+    return np.array([hit[j:j + w].any() for j in range(int(horizon))])
+
+
+def detect_obstacles(structure: FormationLike, sigma, boxes: Boxes, detection_range: float,
+                     T: float = 0.1, lookahead_steps: int = 0, scale=None) -> bool:
+    """This step's flag: :func:`predict_detections` with ``horizon=1``."""
+    return bool(predict_detections(structure, sigma, boxes, detection_range, T, 1,
+                                   lookahead_steps, scale)[0])

@@ -1,0 +1,22 @@
+"""Shared fixtures for the simulation tests."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nmm_envs.sim.config import ObjectParams, TeamInit, WorldConfig
+
+TRIANGLE = np.array([[0.3, 0.5], [-0.58, 0.0], [0.3, -0.5]])
+BASE_OFFSETS = np.array([[0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]])  # base point minus EE
+
+
+@pytest.fixture
+def team_config() -> WorldConfig:
+    return WorldConfig(obj=ObjectParams(TRIANGLE, mass=2.0))
+
+
+@pytest.fixture
+def team_init() -> TeamInit:
+    ee = TRIANGLE + np.array([1.0, 0.0])
+    return TeamInit(ee_pos=ee, base_pos=ee + BASE_OFFSETS, heading=np.zeros(3))
