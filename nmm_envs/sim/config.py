@@ -229,6 +229,11 @@ class WorldConfig:
     reach : tuple of 2 floats
         EE-to-base distances (m) the robot must reach; the robot is rejected at construction if
         its well-conditioned reach does not cover them (the scenarios use 0.1-0.7 m).
+    ideal_grasp_breaks : bool
+        Ideal backend only: whether the virtual grasp breaks at ``grasp_force_limit``. Off by
+        default: the paper's model has no physical grasp, and its examples start with the EEs
+        far from the object's formation (the reported internal force is then large but says
+        only how far the EEs are from a rigid fit).
     carry_object : bool
         PyBullet backend: whether the object exists and is grasped. Without it the robots move
         alone and the reported object pose is the rigid fit of the grasp points to the EEs.
@@ -254,6 +259,7 @@ class WorldConfig:
     grasp_stiffness: float = 2000.0
     solver_iterations: int = 50
     carry_object: bool = True
+    ideal_grasp_breaks: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot, RobotParams):
