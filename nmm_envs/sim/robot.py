@@ -66,6 +66,10 @@ class RobotParams:
         Bound on each arm joint torque, N m.
     wheel_friction : float
         Coulomb friction coefficient of the wheels on the ground (the caster has none).
+    elbow_limits : tuple of 2 floats
+        Range of the second arm joint, rad, within (0, pi): the elbow stays on one side
+        (the inverse kinematics' ``elbow=+1`` solution) and stops short of the stretched and
+        the folded arm, where the arm would otherwise pass through its singularity and flip.
     singularity_threshold : float
         Arm manipulability (m^2, the area l1 l2 |sin q2| for two links) below which the
         decoupling layer switches to a damped inverse and flags the robot as singular.
@@ -92,6 +96,7 @@ class RobotParams:
     arm_torque_limits: tuple[float, ...] = (40.0, 25.0)
     wheel_friction: float = 1.2
     singularity_threshold: float = 0.012
+    elbow_limits: tuple[float, float] = (0.05, math.pi - 0.05)
 
     def __post_init__(self) -> None:
         positive = {
@@ -138,6 +143,11 @@ class RobotParams:
                 raise ValueError(
                     f"RobotParams.{name} must all be positive finite numbers, got {seq!r}"
                 )
+        lo, hi = self.elbow_limits
+        if not (0.0 < lo < hi < math.pi):
+            raise ValueError(
+                f"RobotParams.elbow_limits must satisfy 0 < lo < hi < pi, got {self.elbow_limits!r}"
+            )
         if self.caster_x <= 0:
             raise ValueError("RobotParams.caster_x must be > 0 (the caster is ahead of the axle)")
         if not 0 < self.chassis_com_x < self.caster_x:
@@ -314,10 +324,15 @@ def robot_urdf(p: RobotParams, color=(0.2, 0.4, 0.8)) -> str:
             f'<collision><origin xyz="{length / 2} 0 0" rpy="0 1.5707963267948966 0"/>'
             f"<geometry>{geom}</geometry></collision></link>"
         )
+        if i == 1:  # the elbow keeps to one side: it stops short of the stretched/folded arm
+            lo, hi = p.elbow_limits
+            kind, limits = "revolute", f'lower="{lo}" upper="{hi}" '
+        else:
+            kind, limits = "continuous", ""
         parts.append(
-            f'<joint name="arm_joint{i + 1}" type="continuous"><parent link="{parent}"/>'
+            f'<joint name="arm_joint{i + 1}" type="{kind}"><parent link="{parent}"/>'
             f'<child link="{name}"/><origin xyz="{origin[0]} {origin[1]} {origin[2]}"/>'
-            f'<axis xyz="0 0 1"/><limit effort="{p.arm_torque_limits[i]}" velocity="100"/>'
+            f'<axis xyz="0 0 1"/><limit {limits}effort="{p.arm_torque_limits[i]}" velocity="100"/>'
             '<dynamics damping="0" friction="0"/></joint>'
         )
         parent = name

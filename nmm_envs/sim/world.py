@@ -45,8 +45,9 @@ def place_team(config: WorldConfig, init: TeamInit, ees_on_grasp_points: bool) -
     * The object's start pose is the least-squares rigid fit of its grasp points to the
       requested EE positions. With ``ees_on_grasp_points`` (PyBullet: the EEs hold the object)
       the EEs start exactly on the fitted grasp points.
-    * A base whose look-ahead point is out of its arm's well-conditioned reach of its EE is
-      moved along the EE-base line to the nearest reachable distance (with a warning).
+    * A base whose look-ahead point is not within ``config.reach`` of its EE (the reach the
+      scenarios are designed for, inside the arm's well-conditioned reach) is moved along the
+      EE-base line to the nearest such distance (with a warning).
     """
     n = config.n_robots
     if init.n_robots != n:
@@ -62,9 +63,7 @@ def place_team(config: WorldConfig, init: TeamInit, ees_on_grasp_points: bool) -
                 f"robot {i}: EE moved {moved[i]:.3f} m onto its grasp point "
                 f"{np.round(ee[i], 3).tolist()}"
             )
-    lo, hi = config.robot.reach_interval()
-    margin = 0.02 * (hi - lo)
-    lo, hi = lo + margin, hi - margin
+    lo, hi = config.reach  # the reach the robot is designed for, inside its well-conditioned one
     base = init.base_pos.copy()
     for i in range(n):
         rel = base[i] - ee[i]

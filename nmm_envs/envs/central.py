@@ -1,0 +1,69 @@
+"""Centralised single-agent view (Gymnasium): joint observation and joint action.
+
+For single-agent RL libraries (stable-baselines3) and centralised controllers: the
+observation is every agent's observation concatenated (``n * size``), the action is the flat
+``Box(-1, 1, (4 n,))`` of all agents' ``[task x, task y, null x, null y]``, the reward is the
+team's mean reward. ``info`` holds the per-agent infos under ``"agents"`` and, at the end,
+the episode summary under ``"episode"``.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+
+from .coop_transport import CoopTransportEnv
+
+__all__ = ["CentralTransportEnv"]
+
+
+class CentralTransportEnv(gymnasium.Env):
+    """Gymnasium wrapper of :class:`CoopTransportEnv` with joint spaces (kwargs pass through)."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        if "action_format" in kwargs:
+            raise TypeError("CentralTransportEnv always uses the flat action format")
+        self.par_env = CoopTransportEnv(render_mode=render_mode, action_format="flat", **kwargs)
+        self.render_mode = render_mode
+        self.agents = list(self.par_env.possible_agents)
+        n, size = len(self.agents), self.par_env.observation_layout.size
+        self.observation_space = gymnasium.spaces.Box(
+            -np.inf, np.inf, (n * size,), dtype=np.float32
+        )
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (4 * n,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        obs, infos = self.par_env.reset(seed=seed, options=options)
+        return self._joint(obs), {"agents": infos}
+
+    def _joint(self, obs: dict) -> np.ndarray:
+        return np.concatenate([obs[a] for a in self.agents]).astype(np.float32)
+
+    def step(self, action):
+        action = np.asarray(action, dtype=float)
+        if action.shape != self.action_space.shape:
+            raise ValueError(
+                f"action must have shape {self.action_space.shape}, got {action.shape}"
+            )
+        per_agent = {a: action[4 * i : 4 * i + 4] for i, a in enumerate(self.agents)}
+        obs, rewards, terms, truncs, infos = self.par_env.step(per_agent)
+        info = {"agents": infos}
+        first = infos[self.agents[0]]
+        if "episode" in first:
+            info["episode_summary"] = first["episode"]
+        return (
+            self._joint(obs),
+            float(np.mean([rewards[a] for a in self.agents])),
+            bool(terms[self.agents[0]]),
+            bool(truncs[self.agents[0]]),
+            info,
+        )
+
+    def render(self):
+        return self.par_env.render()
+
+    def close(self):
+        self.par_env.close()

@@ -1,0 +1,10 @@
+"""PettingZoo constructors for ``nmm_envs/CoopTransport-v0``.
+
+See :class:`nmm_envs.envs.coop_transport.CoopTransportEnv`.
+"""
+
+from ._factory import constructors
+
+parallel_env, env, raw_env = constructors(scenario="example_a")
+
+__all__ = ["parallel_env", "env", "raw_env"]
