@@ -293,3 +293,31 @@ def test_subprocess_vector_env(backend):
     obs, rew, term, trunc, _ = envs.step(np.zeros(envs.action_space.shape))
     assert rew.shape == (2,) and np.all(np.isfinite(obs))
     envs.close()
+
+
+def _no_gui(env_fn):
+    """render_test builds every mode; PyBullet's GUI needs a display, so human mode falls back
+    to no rendering here (the rgb_array path is what the test exercises)."""
+
+    def make(render_mode=None):
+        return env_fn(render_mode=None if render_mode == "human" else render_mode)
+
+    return make
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("env_id", ["nmm_envs/ExampleA-v0", "nmm_envs/ExampleB-v0"])
+def test_render_rgb_array(env_id, backend):
+    from pettingzoo.test import render_test
+
+    def env_fn(render_mode=None):
+        return pettingzoo.make(
+            "aec", env_id, backend=backend, render_mode=render_mode, render_size=(160, 120)
+        )
+
+    render_test(_no_gui(env_fn))
+    env = env_fn(render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
+    env.close()

@@ -391,11 +391,23 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                 self.scenario, width=self.render_size[0], height=self.render_size[1]
             )
         refs = self.task.references
-        frame = self._renderer.draw(self._state, ee_ref=refs.ee.pos, base_ref=refs.base.pos)
+        frame = self._renderer.render(self._state, ee_ref=refs.ee.pos, base_ref=refs.base.pos)
         if self.render_mode == "human":
-            self._renderer.show(frame)
+            self._show(frame)
             return None
         return frame
+
+    def _show(self, frame: np.ndarray) -> None:
+        """Human mode of the ideal backend: the top-down frame in a matplotlib window."""
+        import matplotlib.pyplot as plt
+
+        if getattr(self, "_window", None) is None:
+            fig, ax = plt.subplots()
+            ax.set_axis_off()
+            self._window = (fig, ax.imshow(frame))
+        else:
+            self._window[1].set_data(frame)
+        plt.pause(1.0 / self.metadata["render_fps"])
 
     def close(self) -> None:
         if self.world is not None:
@@ -404,3 +416,8 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         if self._renderer is not None and hasattr(self._renderer, "close"):
             self._renderer.close()
         self._renderer = None
+        if getattr(self, "_window", None) is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window[0])
+            self._window = None

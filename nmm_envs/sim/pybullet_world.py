@@ -31,22 +31,12 @@ from pybullet_utils import bullet_client
 from .config import TeamInit, WorldConfig
 from .fast_decoupling import TwoLinkDecoupler
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d
-from .robot import robot_urdf
+from .robot import ROBOT_COLORS, robot_urdf
 from .state import Contacts, TeamState
 from .world import World, place_team
 
 __all__ = ["PyBulletWorld"]
 
-_COLORS = [
-    (0.15, 0.35, 0.85),
-    (0.1, 0.1, 0.1),
-    (0.85, 0.15, 0.15),
-    (0.2, 0.65, 0.3),
-    (0.6, 0.3, 0.75),
-    (0.9, 0.55, 0.1),
-    (0.2, 0.7, 0.75),
-    (0.55, 0.55, 0.55),
-]
 _GRAVITY = 9.81
 
 
@@ -113,7 +103,7 @@ class PyBulletWorld(World):
         for i in range(n):
             path = os.path.join(self._tmpdir.name, f"nmm_{i}.urdf")
             with open(path, "w") as fh:
-                fh.write(robot_urdf(rp, color=_COLORS[i % len(_COLORS)]))
+                fh.write(robot_urdf(rp, color=ROBOT_COLORS[i % len(ROBOT_COLORS)]))
             quat = c.getQuaternionFromEuler([0, 0, pl.heading[i]])
             body = c.loadURDF(
                 path,

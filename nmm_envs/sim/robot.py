@@ -28,7 +28,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RobotParams", "robot_urdf"]
+__all__ = ["ROBOT_COLORS", "RobotParams", "robot_urdf"]
+
+ROBOT_COLORS = (
+    (0.15, 0.35, 0.85),
+    (0.1, 0.1, 0.1),
+    (0.85, 0.15, 0.15),
+    (0.2, 0.65, 0.3),
+    (0.6, 0.3, 0.75),
+    (0.9, 0.55, 0.1),
+    (0.2, 0.7, 0.75),
+    (0.55, 0.55, 0.55),
+)
+"""RGB colour (0-1) of robot i: ``ROBOT_COLORS[i % 8]``, in the simulation and in every plot."""
 
 
 @dataclass(frozen=True)

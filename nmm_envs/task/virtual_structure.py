@@ -150,17 +150,25 @@ def reference_nodes(baseline: Baseline, offsets, sigma, sigma_dot=1.0, scale=1.0
     sdd = np.asarray(sigma_ddot, dtype=float)[..., None]
     if not (np.all(np.isfinite(sd)) and np.all(np.isfinite(sdd))):
         raise ValueError("sigma_dot and sigma_ddot must be finite")
-    y, yd, ydd = (as_scale_matrix(v)[..., None, :, :] for v in (scale, scale_rate, scale_accel))
     b = baseline.evaluate(s)
-    r = rotation(b.phi)  # (..., n, 2, 2)
-    q = np.einsum("...ij,...jk,...k->...i", r, y, l)
-    qd = np.einsum("...ij,...jk,...k->...i", r, yd, l)
-    qdd = np.einsum("...ij,...jk,...k->...i", r, ydd, l)
+    c, sn = np.cos(b.phi), np.sin(b.phi)  # (..., n)
+
+    def rotated(scale_like):
+        # R(phi) Y l, written out: Y l per node, then the rotation (no 2x2 matrix products)
+        y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
+        yx = y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1]
+        yy = y[..., 1, 0] * l[:, 0] + y[..., 1, 1] * l[:, 1]
+        return np.stack([c * yx - sn * yy, sn * yx + c * yy], axis=-1)  # (..., n, 2)
+
+    q = rotated(scale)
+    qd = rotated(scale_rate) if np.any(scale_rate) else np.zeros_like(q)
+    qdd = rotated(scale_accel) if np.any(scale_accel) else 0.0
 
     p1, p2 = b.dphi[..., None], b.ddphi[..., None]
-    dgds = b.d1 + p1 * _perp(q)
+    pq = _perp(q)
+    dgds = b.d1 + p1 * pq
     vel = dgds * sd + qd
-    acc = (b.d2 + p2 * _perp(q) - p1**2 * q) * sd**2 + dgds * sdd + 2.0 * p1 * sd * _perp(qd) + qdd
+    acc = (b.d2 + p2 * pq - p1**2 * q) * sd**2 + dgds * sdd + 2.0 * p1 * sd * _perp(qd) + qdd
     return ReferenceState(s, b.pos + q, vel, acc, dgds, b.phi)
 
 
