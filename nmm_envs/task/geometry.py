@@ -36,6 +36,7 @@ __all__ = [
     "disc_overlaps_box",
     "points_near_boxes",
     "predict_detections",
+    "detections_from_positions",
 ]
 
 
@@ -236,9 +237,19 @@ def predict_detections(structure: FormationLike, sigma, boxes: Boxes, detection_
     m = int(horizon) + int(lookahead_steps)
     sig = s0[None, :] + np.arange(m)[:, None] * (T * structure.v_s)
     pts = structure.positions(sig, scale=1.0 if scale is None else scale)  # (m, n, 2)
+    return detections_from_positions(pts, boxes, detection_range, int(horizon), int(lookahead_steps))
+
+
+def detections_from_positions(pts: np.ndarray, boxes: Boxes, detection_range: float, horizon: int,
+                              lookahead_steps: int) -> np.ndarray:
+    """The flags of :func:`predict_detections` from the node positions it would compute.
+
+    ``pts`` (horizon + lookahead_steps, n, 2) holds the untransformed formation's nodes at
+    steps k .. k + horizon + lookahead_steps - 1; for callers that have evaluated them already.
+    """
     hit = np.any(points_near_boxes(pts, boxes, detection_range), axis=-1)  # (m,)
-    w = int(lookahead_steps) + 1
-    return np.array([hit[j:j + w].any() for j in range(int(horizon))])
+    w = lookahead_steps + 1
+    return np.array([hit[j:j + w].any() for j in range(horizon)])
 
 
 def detect_obstacles(structure: FormationLike, sigma, boxes: Boxes, detection_range: float,

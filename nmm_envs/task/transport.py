@@ -37,13 +37,15 @@ import numpy as np
 
 from ..sim.rigid_fit import transform_points
 from ..sim.state import TeamState
-from .geometry import predict_detections
+from .baseline import BaselineState
+from .geometry import detections_from_positions
 from .scenario import Scenario
 from .virtual_structure import (
     FormationTransform,
     PathParameterUpdate,
     ReferenceState,
     VirtualStructure,
+    compose_nodes,
 )
 
 __all__ = ["RewardWeights", "References", "StepOutcome", "TransportTask", "REWARD_TERMS"]
@@ -125,6 +127,11 @@ def _rows(ref: ReferenceState, index) -> ReferenceState:
 _row = _rows
 
 
+def _take(b: BaselineState, index) -> BaselineState:
+    fields = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")
+    return BaselineState(*(getattr(b, f)[index] for f in fields))
+
+
 class TransportTask:
     """Task logic of one scenario (backend- and policy-independent).
 
@@ -203,36 +210,50 @@ class TransportTask:
     def references(self) -> References:
         return self._refs
 
-    def _near(self, horizon: int) -> np.ndarray:
-        if len(self._boxes.centres) == 0:
-            return np.zeros(horizon, dtype=bool)
-        tr = self.scenario.transform
-        return predict_detections(
-            self.base_structure,
-            self.sigma_base,
-            self._boxes,
-            tr.detection_range,
-            self.scenario.control_period,
-            horizon=horizon,
-            lookahead_steps=tr.lookahead_steps,
-            scale=self.transform.base_scale,
-        )
-
     def _references(self) -> References:
-        """References now and H steps ahead; one vectorised evaluation per structure."""
-        sc, H, T = self.scenario, self.horizon, self.scenario.control_period
-        near = self._near(H + 1)
+        """References now and H steps ahead, and this step's detection, from one evaluation."""
+        sc, H, T, tr = (
+            self.scenario,
+            self.horizon,
+            self.scenario.control_period,
+            self.scenario.transform,
+        )
+        obstacles = len(self._boxes.centres) > 0
+        rows = H + 1 + (H + tr.lookahead_steps if obstacles else 0)
+        steps = np.arange(rows)[:, None] * (T * sc.v_s)
+        # one baseline evaluation for both structures: sigma (2, rows, n) = [EE, base]
+        sig = np.minimum(
+            np.stack([self.sigma_ee, self.sigma_base])[:, None, :] + steps, sc.sigma_end
+        )
+        b = sc.baseline.evaluate(sig)
+        if obstacles:  # the unshrunk base formation now and ahead, as predict_detections sees it
+            unshrunk = compose_nodes(
+                _take(b, 1),
+                self.base_structure.offsets,
+                0.0,
+                0.0,
+                self.transform.base_scale,
+                0.0,
+                0.0,
+            ).pos
+            near = detections_from_positions(
+                unshrunk, self._boxes, tr.detection_range, H + 1, tr.lookahead_steps
+            )
+        else:
+            near = np.zeros(H + 1, dtype=bool)
         self._near_now = bool(near[0])  # this step's detection flag, used by advance()
         _, scales, rates = self.transform.schedule(near, T)  # (H+2, 2, 2), (H+1, 2, 2)
-        steps = np.arange(H + 1)[:, None] * (T * sc.v_s)
-        sig_ee = np.minimum(self.sigma_ee[None] + steps, sc.sigma_end)  # (H+1, n)
-        sig_b = np.minimum(self.sigma_base[None] + steps, sc.sigma_end)
-        ee = self.ee_structure.nodes(sig_ee, sigma_dot=np.where(sig_ee < sc.sigma_end, sc.v_s, 0.0))
-        base = self.base_structure.nodes(
-            sig_b,
-            sigma_dot=np.where(sig_b < sc.sigma_end, sc.v_s, 0.0),
-            scale=scales[: H + 1],
-            scale_rate=rates[: H + 1],
+        now = _take(b, (slice(None), slice(0, H + 1)))
+        sd = np.where(now.sigma < sc.sigma_end, sc.v_s, 0.0)[..., None]
+        ee = compose_nodes(_take(now, 0), self.ee_structure.offsets, sd[0], 0.0, 1.0, 0.0, 0.0)
+        base = compose_nodes(
+            _take(now, 1),
+            self.base_structure.offsets,
+            sd[1],
+            0.0,
+            scales[: H + 1],
+            rates[: H + 1],
+            0.0,
         )
         return References(
             _row(ee, 0),
@@ -273,31 +294,22 @@ class TransportTask:
         self, s: TeamState, refs: References, actions: np.ndarray, clipped: np.ndarray
     ) -> StepOutcome:
         sc, w = self.scenario, self.weights
-        e_m = np.linalg.norm(refs.ee.pos - s.ee_pos, axis=1)
-        e_b = np.linalg.norm(refs.base.pos - s.base_pos, axis=1)
-        ev_m = np.linalg.norm(refs.ee.vel - s.ee_vel, axis=1)
-        ev_b = np.linalg.norm(refs.base.vel - s.base_vel, axis=1)
+        own = np.stack([s.ee_pos, s.base_pos, s.ee_vel, s.base_vel])
+        diff = np.stack([refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel]) - own  # (4, n, 2)
+        sq = np.einsum("kni,kni->kn", diff, diff)
+        e_m, e_b, ev_m, ev_b = np.sqrt(sq)
         a_ij = self.adjacency
         dsm = refs.sigma_ee[:, None] - refs.sigma_ee[None, :]
         dsb = refs.sigma_base[:, None] - refs.sigma_base[None, :]
         sync_i = np.sum(a_ij * (dsm**2 + dsb**2), axis=1)
         c = s.contacts
         collided = c.base_obstacle | c.base_base | c.arm_obstacle
-        force = np.linalg.norm(s.internal_force, axis=1)
+        force = np.hypot(s.internal_force[:, 0], s.internal_force[:, 1])
         i, j = self.edges
         if len(i):
             sync_edges = np.concatenate([np.abs(dsm[i, j]), np.abs(dsb[i, j])])
-            form = np.concatenate(
-                [
-                    np.linalg.norm(
-                        (s.ee_pos[i] - s.ee_pos[j]) - (refs.ee.pos[i] - refs.ee.pos[j]), axis=1
-                    ),
-                    np.linalg.norm(
-                        (s.base_pos[i] - s.base_pos[j]) - (refs.base.pos[i] - refs.base.pos[j]),
-                        axis=1,
-                    ),
-                ]
-            )
+            gap = diff[:2, j] - diff[:2, i]  # relative-position errors of both structures
+            form = np.sqrt(np.einsum("kei,kei->ke", gap, gap)).ravel()
         else:
             sync_edges = form = np.zeros(1)
         held = transform_points(s.object_pose, sc.ee_offsets).mean(axis=0)
@@ -341,10 +353,11 @@ class TransportTask:
             "formation_scale": float(refs.scale[0, 0]),
             "delivered": delivered,
         }
-        self._sums["ee_err"] += float(np.mean(e_m**2))
-        self._sums["base_err"] += float(np.mean(e_b**2))
-        self._sums["ee_vel_err"] += float(np.mean(ev_m**2))
-        self._sums["base_vel_err"] += float(np.mean(ev_b**2))
+        mean_sq = sq.mean(axis=1)
+        self._sums["ee_err"] += float(mean_sq[0])
+        self._sums["base_err"] += float(mean_sq[1])
+        self._sums["ee_vel_err"] += float(mean_sq[2])
+        self._sums["base_vel_err"] += float(mean_sq[3])
         self._sums["sync_err"] += float(np.mean(sync_edges**2))
         self._sums["formation_err"] += float(np.mean(form**2))
         self._count += 1

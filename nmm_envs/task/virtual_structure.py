@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .baseline import Baseline, _as_sigma
+from .baseline import Baseline, BaselineState, _as_sigma
 
 __all__ = [
     "FormationTransform",
@@ -48,6 +48,7 @@ __all__ = [
     "ReferenceState",
     "VirtualStructure",
     "as_scale_matrix",
+    "compose_nodes",
     "reference_nodes",
     "rotation",
     "transform_scale",
@@ -150,7 +151,19 @@ def reference_nodes(baseline: Baseline, offsets, sigma, sigma_dot=1.0, scale=1.0
     sdd = np.asarray(sigma_ddot, dtype=float)[..., None]
     if not (np.all(np.isfinite(sd)) and np.all(np.isfinite(sdd))):
         raise ValueError("sigma_dot and sigma_ddot must be finite")
-    b = baseline.evaluate(s)
+    return compose_nodes(baseline.evaluate(s), l, sd, sdd, scale, scale_rate, scale_accel)
+
+
+def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_rate, scale_accel
+                  ) -> ReferenceState:
+    """The node formulas of :func:`reference_nodes` on an evaluated baseline (no checks).
+
+    ``b`` holds the baseline at the nodes' sigmas (leading shape (..., n)), ``offsets`` is a
+    validated (n, 2) array and ``sd``, ``sdd`` are sigma_dot and sigma_ddot with a trailing
+    axis of length 1. Callers that evaluate one baseline for several structures at once (the
+    env does, every step) use this to skip the repeated evaluation and validation.
+    """
+    l = offsets
     c, sn = np.cos(b.phi), np.sin(b.phi)  # (..., n)
 
     def rotated(scale_like):
@@ -169,7 +182,7 @@ def reference_nodes(baseline: Baseline, offsets, sigma, sigma_dot=1.0, scale=1.0
     dgds = b.d1 + p1 * pq
     vel = dgds * sd + qd
     acc = (b.d2 + p2 * pq - p1**2 * q) * sd**2 + dgds * sdd + 2.0 * p1 * sd * _perp(qd) + qdd
-    return ReferenceState(s, b.pos + q, vel, acc, dgds, b.phi)
+    return ReferenceState(b.sigma, b.pos + q, vel, acc, dgds, b.phi)
 
 
 @dataclass(frozen=True, eq=False)
