@@ -237,7 +237,8 @@ def predict_detections(structure: FormationLike, sigma, boxes: Boxes, detection_
     m = int(horizon) + int(lookahead_steps)
     sig = s0[None, :] + np.arange(m)[:, None] * (T * structure.v_s)
     pts = structure.positions(sig, scale=1.0 if scale is None else scale)  # (m, n, 2)
-    return detections_from_positions(pts, boxes, detection_range, int(horizon), int(lookahead_steps))
+    return detections_from_positions(pts, boxes, detection_range, int(horizon),
+                                     int(lookahead_steps))
 
 
 def detections_from_positions(pts: np.ndarray, boxes: Boxes, detection_range: float, horizon: int,
