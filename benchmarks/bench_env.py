@@ -54,7 +54,8 @@ def main(argv=None) -> None:
     warnings.simplefilter("ignore")
     T = 0.1
     print(f"ExampleA-v0, zero actions, {args.runs} runs of {args.steps} steps (medians)")
-    print(f"{'backend':9s} {'env steps/s':>12s} {'real-time':>10s} {'world steps/s':>14s} {'overhead':>9s}")
+    head = ("backend", "env steps/s", "real-time", "world steps/s", "overhead")
+    print(f"{head[0]:9s} {head[1]:>12s} {head[2]:>10s} {head[3]:>14s} {head[4]:>9s}")
     for backend in ("pybullet", "ideal"):
         env_t, world_t = [], []
         for _ in range(args.runs):  # interleaved: both see the same load

@@ -63,9 +63,11 @@ def main(argv=None) -> None:
         rates["pybullet"].append(real_time_factor(PyBulletWorld, args.seconds))
         rates["ideal"].append(real_time_factor(IdealWorld, args.seconds))
     med = {k: statistics.median(v) for k, v in rates.items()}
-    print(f"3 NMMs + object + 2 obstacles, 240 Hz physics, T = 0.1 s, {args.runs} runs of {args.seconds} s")
+    print("3 NMMs + object + 2 obstacles, 240 Hz physics, T = 0.1 s, "
+          f"{args.runs} runs of {args.seconds} s")
     for k, v in rates.items():
-        print(f"  {k:9s} real-time factor: median {med[k]:8.1f}x  (runs: {', '.join(f'{x:.1f}' for x in v)})")
+        runs = ", ".join(f"{x:.1f}" for x in v)
+        print(f"  {k:9s} real-time factor: median {med[k]:8.1f}x  (runs: {runs})")
     print(f"  ideal / pybullet speed ratio: {med['ideal'] / med['pybullet']:.1f}")
 
 

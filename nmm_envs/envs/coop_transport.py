@@ -90,7 +90,8 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     ``render_mode`` (``"rgb_array"`` or ``"human"``), ``max_cycles``, ``preview_horizon`` (5),
     ``obstacle_slots`` (4), ``action_format``, ``reward_weights``, ``terminate_on_collision``,
     ``procedural`` (draw a new scenario of ``procedural_config`` from the env's generator at
-    every reset), ``procedural_config``, ``init_noise`` (std of a Gaussian perturbation of the
+    every reset), ``procedural_config`` (a :class:`~nmm_envs.task.procedural.ProceduralConfig`
+    with one team size; default 3 robots), ``init_noise`` (std of a Gaussian perturbation of the
     initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames).
     """
 
@@ -154,10 +155,19 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         self.render_mode = render_mode
         self.action_format = action_format
         self.procedural = bool(procedural)
-        if self.procedural and procedural_config is None:
+        if self.procedural:
             from ..task.procedural import ProceduralConfig
 
-            procedural_config = ProceduralConfig()
+            if procedural_config is None:
+                procedural_config = ProceduralConfig(n_robots=3)
+            elif not isinstance(procedural_config, ProceduralConfig):
+                raise TypeError("procedural_config must be a ProceduralConfig")
+            lo, hi = procedural_config.n_robots
+            if lo != hi:
+                raise ValueError(
+                    "procedural_config.n_robots must be one team size for fixed spaces, "
+                    f"got {lo}..{hi}; make one env per team size"
+                )
         self.procedural_config = procedural_config
         self.init_noise = float(init_noise)
         self.render_size = tuple(render_size)
@@ -232,10 +242,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         if self.procedural:
             from ..task.procedural import sample_scenario
 
-            sc = sample_scenario(self._np_random, self.procedural_config)
-            if sc.n_robots != len(self.possible_agents):
-                raise ValueError("procedural_config must fix n_robots for the env's spaces")
-            self._set_scenario(sc)
+            self._set_scenario(sample_scenario(self._np_random, self.procedural_config))
         self.task.reset()
         if self.world is not None:
             self.world.close()

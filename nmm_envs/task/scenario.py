@@ -222,8 +222,9 @@ class Scenario:
         ):
             raise ValueError("initial path parameters lie beyond sigma_end")
         # the arm must reach every EE-to-base offset of both structures, shrunk and unshrunk
-        dist = np.linalg.norm(self.base_offsets - self.ee_offsets, axis=1)
-        shrink = self.transform.a * (1 - self.transform.b)
+        a = self.transform.a
+        dist = np.linalg.norm(a * self.base_offsets - self.ee_offsets, axis=1)
+        shrink = a * (1 - self.transform.b)
         dist_shrunk = np.linalg.norm(shrink * self.base_offsets - self.ee_offsets, axis=1)
         self.robot.check_reach(
             np.concatenate([dist, dist_shrunk]), what=f"scenario {self.name!r} EE-to-base offsets"
