@@ -1,0 +1,145 @@
+"""The interface every policy implements (reference, learned, trivial).
+
+A policy is built from the *static* scenario description and the env's observation layout and
+acts on observations only: it never sees the simulator. Two calling conventions:
+
+* PettingZoo: ``act({agent: obs}) -> {agent: action}`` over the live agents' dicts;
+* stable-baselines3: ``predict(observation, state, episode_start, deterministic)`` with a batch
+  of per-agent observations ``(batch, obs_size)``, the team's agents in index order (so the
+  batch is a multiple of the team size), returning flat actions ``(batch, 4)`` in [-1, 1].
+
+Actions are normalised accelerations (divide m/s^2 by the scenario's ``u_max``); ``act``
+returns them in the env's action format (``"dict"``: ``{"task": (2,), "null": (2,)}``, or
+``"flat"``: ``(4,)``).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from nmm_envs.envs.observation import ObservationLayout
+from nmm_envs.task.scenario import Scenario
+
+__all__ = ["Policy", "ZeroPolicy", "RandomPolicy", "agent_ids"]
+
+
+def agent_ids(n: int) -> list[str]:
+    """The env's agent ids ``nmm_0 .. nmm_{n-1}``."""
+    return [f"nmm_{i}" for i in range(n)]
+
+
+class Policy(abc.ABC):
+    """Base class: subclasses implement :meth:`act_array`.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The static task description (formations, graph, bounds, obstacles, rates).
+    layout : ObservationLayout
+        How to read the observation vectors (``env.observation_layout``).
+    action_format : {"dict", "flat"}
+        The env's action format.
+    """
+
+    name = "policy"
+
+    def __init__(self, scenario: Scenario, layout: ObservationLayout, action_format: str = "dict"):
+        if not isinstance(scenario, Scenario):
+            raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+        if not isinstance(layout, ObservationLayout):
+            raise TypeError(f"layout must be an ObservationLayout, got {type(layout).__name__}")
+        if action_format not in ("dict", "flat"):
+            raise ValueError(f"unknown action_format {action_format!r}; choose 'dict' or 'flat'")
+        if layout.n != scenario.n_robots:
+            raise ValueError(
+                f"layout is for {layout.n} robots, the scenario has {scenario.n_robots}"
+            )
+        self.scenario = scenario
+        self.layout = layout
+        self.action_format = action_format
+        self.agents = agent_ids(scenario.n_robots)
+
+    @classmethod
+    def from_env(cls, env, **kwargs):
+        """Build the policy for a (PettingZoo) env: its scenario, layout and action format."""
+        base = getattr(env, "unwrapped", env)
+        return cls(base.scenario, base.observation_layout, base.action_format, **kwargs)
+
+    def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
+        """Start a new episode (clear internal state; reseed randomness)."""
+
+    @abc.abstractmethod
+    def act_array(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (n, 4) in [-1, 1] from the team's observations (n, obs_size)."""
+
+    # -- the two calling conventions -----------------------------------------------------------
+    def act(self, observations: dict) -> dict:
+        """PettingZoo dicts: ``{agent: obs}`` of the live agents -> ``{agent: action}``."""
+        unknown = [a for a in observations if a not in self.agents]
+        if unknown:
+            raise ValueError(f"unknown agent id(s) {unknown}; the team is {self.agents}")
+        if not observations:
+            return {}
+        missing = [a for a in self.agents if a not in observations]
+        if missing:
+            raise ValueError(
+                f"{type(self).__name__} needs every agent's observation; missing {missing}"
+            )
+        obs = np.stack([np.asarray(observations[a], dtype=np.float64) for a in self.agents])
+        if obs.shape[1] != self.layout.size:
+            raise ValueError(
+                f"observations have {obs.shape[1]} entries, the layout has {self.layout.size}"
+            )
+        actions = np.clip(self.act_array(obs), -1.0, 1.0)
+        return {a: self._format(actions[i]) for i, a in enumerate(self.agents)}
+
+    def _format(self, a: np.ndarray):
+        if self.action_format == "flat":
+            return a.astype(np.float32)
+        return {"task": a[:2].astype(np.float32), "null": a[2:].astype(np.float32)}
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """SB3's signature on a per-agent view: (batch, obs_size) -> ((batch, 4), state)."""
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        obs = obs.reshape(-1, self.layout.size)
+        n = self.scenario.n_robots
+        if len(obs) % n:
+            raise ValueError(
+                f"a batch of {len(obs)} observations is not a whole number of {n}-robot teams"
+            )
+        if episode_start is not None and np.any(episode_start):
+            self.reset()
+        out = np.concatenate(
+            [self.act_array(team) for team in obs.reshape(-1, n, self.layout.size)]
+        )
+        out = np.clip(out, -1.0, 1.0).astype(np.float32)
+        return (out[0] if single else out), state
+
+
+class ZeroPolicy(Policy):
+    """Commands zero acceleration (the floor of the leaderboard)."""
+
+    name = "zero"
+
+    def act_array(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((len(obs), 4))
+
+
+class RandomPolicy(Policy):
+    """Uniform random actions in [-1, 1], seeded by :meth:`reset`."""
+
+    name = "random"
+
+    def __init__(self, scenario, layout, action_format="dict", seed: int | None = None):
+        super().__init__(scenario, layout, action_format)
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+
+    def act_array(self, obs: np.ndarray) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, (len(obs), 4))
