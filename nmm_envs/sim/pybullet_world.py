@@ -279,10 +279,13 @@ class PyBulletWorld(World):
         fast = self._fast
         um = [tuple(row) for row in u_task.tolist()]
         ub = [tuple(row) for row in u_null.tolist()]
+        fe = self._ee_forces(mode, u_task)  # constant over the period unless measured
+        fe_rows = None if fe is None else fe.tolist()
         for sub in range(cfg.substeps):
-            fe = self._ee_forces(mode, u_task)
+            if mode == "measured" and sub:
+                fe = self._ee_forces(mode, u_task)
+                fe_rows = fe.tolist()
             if fast is not None:
-                fe_rows = None if fe is None else fe.tolist()
                 for i, body in enumerate(self._robots):
                     pos, quat = self._pb_base_pose(body)
                     qx, qy, qz, qw = quat
@@ -349,12 +352,15 @@ class PyBulletWorld(World):
         return out
 
     def _update_grasp(self) -> None:
+        limit2 = self.config.grasp_force_limit**2
+        broken = False
         for i, cid in enumerate(self._constraints):
             # getConstraintState: force the constraint applies to its child (the object);
             # the object pushes back on the EE with the opposite force
-            f = self._pb_constraint_state(cid)
-            self._grasp_force[i] = (-f[0], -f[1], -f[2])
-        if np.any(np.linalg.norm(self._grasp_force, axis=1) > self.config.grasp_force_limit):
+            fx, fy, fz = self._pb_constraint_state(cid)[:3]
+            self._grasp_force[i] = (-fx, -fy, -fz)
+            broken |= fx * fx + fy * fy + fz * fz > limit2
+        if broken:
             for cid in self._constraints:
                 self._client.removeConstraint(cid)
             self._constraints = []
