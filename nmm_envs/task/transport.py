@@ -127,6 +127,11 @@ def _rows(ref: ReferenceState, index) -> ReferenceState:
 _row = _rows
 
 
+def _uniform(y: np.ndarray) -> bool:
+    """Whether a (2, 2) scale is a multiple of the identity."""
+    return y[0, 1] == 0.0 and y[1, 0] == 0.0 and y[0, 0] == y[1, 1]
+
+
 def _take(b: BaselineState, index) -> BaselineState:
     fields = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")
     return BaselineState(*(getattr(b, f)[index] for f in fields))
@@ -246,14 +251,12 @@ class TransportTask:
         now = _take(b, (slice(None), slice(0, H + 1)))
         sd = np.where(now.sigma < sc.sigma_end, sc.v_s, 0.0)[..., None]
         ee = compose_nodes(_take(now, 0), self.ee_structure.offsets, sd[0], 0.0, 1.0, 0.0, 0.0)
+        if not rates.any() and _uniform(scales[0]):  # steady formation: a scalar scale
+            scale, rate = float(scales[0, 0, 0]), 0.0
+        else:
+            scale, rate = scales[: H + 1], rates[: H + 1]
         base = compose_nodes(
-            _take(now, 1),
-            self.base_structure.offsets,
-            sd[1],
-            0.0,
-            scales[: H + 1],
-            rates[: H + 1],
-            0.0,
+            _take(now, 1), self.base_structure.offsets, sd[1], 0.0, scale, rate, 0.0
         )
         return References(
             _row(ee, 0),

@@ -79,7 +79,10 @@ def as_scale_matrix(y) -> np.ndarray:
 
 
 def _perp(v: np.ndarray) -> np.ndarray:
-    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+    out = np.empty_like(v)
+    out[..., 0] = -v[..., 1]
+    out[..., 1] = v[..., 0]
+    return out
 
 
 def _check_T(T: float) -> float:
@@ -168,20 +171,29 @@ def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_r
 
     def rotated(scale_like):
         # R(phi) Y l, written out: Y l per node, then the rotation (no 2x2 matrix products)
-        y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
-        yx = y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1]
-        yy = y[..., 1, 0] * l[:, 0] + y[..., 1, 1] * l[:, 1]
-        return np.stack([c * yx - sn * yy, sn * yx + c * yy], axis=-1)  # (..., n, 2)
+        if np.ndim(scale_like) == 0:  # uniform scale: the common case, kept cheap
+            yx, yy = scale_like * l[:, 0], scale_like * l[:, 1]
+        else:
+            y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
+            yx = y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1]
+            yy = y[..., 1, 0] * l[:, 0] + y[..., 1, 1] * l[:, 1]
+        out = np.empty(np.broadcast_shapes(c.shape, np.shape(yx)) + (2,))
+        out[..., 0] = c * yx - sn * yy
+        out[..., 1] = sn * yx + c * yy
+        return out  # (..., n, 2)
 
     q = rotated(scale)
-    qd = rotated(scale_rate) if np.any(scale_rate) else np.zeros_like(q)
+    moving = np.any(scale_rate)
+    qd = rotated(scale_rate) if moving else 0.0
     qdd = rotated(scale_accel) if np.any(scale_accel) else 0.0
 
     p1, p2 = b.dphi[..., None], b.ddphi[..., None]
     pq = _perp(q)
     dgds = b.d1 + p1 * pq
     vel = dgds * sd + qd
-    acc = (b.d2 + p2 * pq - p1**2 * q) * sd**2 + dgds * sdd + 2.0 * p1 * sd * _perp(qd) + qdd
+    acc = (b.d2 + p2 * pq - p1**2 * q) * sd**2 + dgds * sdd + qdd
+    if moving:
+        acc = acc + 2.0 * p1 * sd * _perp(qd)
     return ReferenceState(b.sigma, b.pos + q, vel, acc, dgds, b.phi)
 
 
