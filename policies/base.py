@@ -44,6 +44,9 @@ class Policy(abc.ABC):
     """
 
     name = "policy"
+    clip_actions = True
+    """Whether the policy's actions are clipped to [-1, 1] before they reach the env (a policy
+    without input-constraint handling sets False, and the env clips and counts)."""
 
     def __init__(self, scenario: Scenario, layout: ObservationLayout, action_format: str = "dict"):
         if not isinstance(scenario, Scenario):
@@ -92,7 +95,9 @@ class Policy(abc.ABC):
             raise ValueError(
                 f"observations have {obs.shape[1]} entries, the layout has {self.layout.size}"
             )
-        actions = np.clip(self.act_array(obs), -1.0, 1.0)
+        actions = self.act_array(obs)
+        if self.clip_actions:
+            actions = np.clip(actions, -1.0, 1.0)
         return {a: self._format(actions[i]) for i, a in enumerate(self.agents)}
 
     def _format(self, a: np.ndarray):
@@ -115,7 +120,9 @@ class Policy(abc.ABC):
         out = np.concatenate(
             [self.act_array(team) for team in obs.reshape(-1, n, self.layout.size)]
         )
-        out = np.clip(out, -1.0, 1.0).astype(np.float32)
+        if self.clip_actions:
+            out = np.clip(out, -1.0, 1.0)
+        out = out.astype(np.float32)
         return (out[0] if single else out), state
 
 
