@@ -1,0 +1,289 @@
+"""Reproduce the paper's comparison: GPNN-DMPC vs consensus on Example A, DMPC on Example B.
+
+    python -m baselines.reproduce [--backends ideal pybullet] [--out outputs/reproduction]
+                                  [--duration SECONDS] [--no-video]
+
+Runs DMPC and consensus on ``ExampleA-v0`` and DMPC on ``ExampleB-v0`` on each backend, writes
+the figures that correspond to the paper's (trajectories, Figs. 1, 8; tracking and velocity
+errors, Figs. 2-3, 9-10; neighbour errors on the graph, Figs. 4-5, 12-13; path-parameter
+synchronisation, Fig. 11; inputs with the +-1 bounds, Fig. 6), an MP4 of the PyBullet
+Example B run, a Markdown table of the metrics, and the paper's claims (DESIGN.md,
+"Reproduction targets") checked one by one as held / not held with the measured figures.
+Neither controller is tuned to make a claim hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+from nmm_envs.task.scenario import example_a, example_b
+
+from . import repro_plots as plots
+from .repro_runs import Trace, run_episode
+
+TOL = 0.01  # m and m/s: "converged" means below 1 cm (1 cm/s)
+SCENARIOS = {"example_a": example_a, "example_b": example_b}
+
+
+# -- metrics -------------------------------------------------------------------------------
+def _max_error(tr: Trace) -> np.ndarray:
+    """Largest EE/base position error over robots and spaces per step (T,)."""
+    return np.maximum(tr.errors("ee")[0].max(axis=1), tr.errors("base")[0].max(axis=1))
+
+
+def settling_time(tr: Trace, until: float | None = None) -> float:
+    """First time after which the largest position error stays below TOL (until ``until``)."""
+    err = _max_error(tr)
+    window = tr.t < (until if until is not None else np.inf)
+    bad = np.nonzero((err >= TOL) & window)[0]
+    if len(bad) == 0:
+        return 0.0
+    last = bad[-1]
+    return float(tr.t[last + 1]) if last + 1 < len(tr.t) and window[last + 1] else float("nan")
+
+
+def recovery_time(tr: Trace, start: float, until: float) -> float:
+    """Seconds after ``start`` until the largest error is back below TOL for good (NaN: never)."""
+    err, t = _max_error(tr), tr.t
+    after = (t >= start) & (t < until)
+    bad = np.nonzero((err >= TOL) & after)[0]
+    if len(bad) == 0:
+        return 0.0
+    nxt = bad[-1] + 1
+    return float(t[nxt] - start) if nxt < len(t) and after[nxt] else float("nan")
+
+
+def metrics(tr: Trace, u_max: float) -> dict:
+    late = tr.t > 15.0
+    if tr.scenario == "example_a":  # the disturbance window and 10 s after it are excluded
+        late &= ~((tr.t >= 50.0) & (tr.t < 65.0))
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")  # noqa: E731
+    ee_p, ee_v = tr.errors("ee")
+    b_p, b_v = tr.errors("base")
+    out = {
+        "rms_ee_error_after_15s": rms(ee_p[late]),
+        "rms_base_error_after_15s": rms(b_p[late]),
+        "rms_ee_vel_error_after_15s": rms(ee_v[late]),
+        "rms_base_vel_error_after_15s": rms(b_v[late]),
+        "settling_time": settling_time(tr, until=50.0 if tr.scenario == "example_a" else None),
+        "peak_abs_u": float(np.abs(tr.u_cmd).max()),
+        "rms_u": rms(tr.u_applied),
+        "time_outside_bounds": float(np.mean(np.any(np.abs(tr.u_cmd) > u_max + 1e-9, axis=(1, 2)))),
+        "peak_internal_force": float(tr.internal_force.max()),
+        "collision_steps": int(np.sum(tr.base_contact.any(axis=1))),
+        "delivered": bool(tr.summary.get("delivered")),
+        "max_sync_error_after_10s": float(
+            np.abs(tr.sync_errors("ee")[tr.t > 10.0]).max(initial=0.0)
+        ),
+        "compute_ms_per_step": 1e3 * float(np.mean(tr.compute_time)),
+    }
+    if tr.scenario == "example_a" and tr.t[-1] > 55.0:
+        out["recovery_time_after_disturbance"] = recovery_time(tr, 55.0, 100.0)
+    return out
+
+
+# -- claims ---------------------------------------------------------------------------------
+def check_claims(results: dict, backend: str) -> list[dict]:
+    """The paper's claims (DESIGN.md "Reproduction targets") on one backend's runs."""
+    claims = []
+
+    def claim(cid, text, held, measured):
+        claims.append(
+            {"backend": backend, "id": cid, "claim": text, "held": bool(held), "measured": measured}
+        )
+
+    d, c, b = (
+        results.get((backend, s, ctrl))
+        for s, ctrl in (("example_a", "dmpc"), ("example_a", "consensus"), ("example_b", "dmpc"))
+    )
+    if d and c:
+        claim(
+            "A1",
+            "DMPC tracking and velocity errors converge to zero quickly (below 1 cm within 15 s)",
+            d["settling_time"] <= 15.0 and d["rms_ee_vel_error_after_15s"] < TOL,
+            f"settling {d['settling_time']:.1f} s, RMS EE/base error after 15 s "
+            f"{100 * d['rms_ee_error_after_15s']:.2f}/{100 * d['rms_base_error_after_15s']:.2f} cm",
+        )
+        claim(
+            "A2",
+            "consensus oscillates and settles at a non-zero error within 15 s",
+            c["rms_ee_error_after_15s"] >= TOL or c["rms_base_error_after_15s"] >= TOL,
+            f"consensus RMS EE/base error after 15 s {100 * c['rms_ee_error_after_15s']:.2f}/"
+            f"{100 * c['rms_base_error_after_15s']:.2f} cm, settling {c['settling_time']:.1f} s",
+        )
+        if "recovery_time_after_disturbance" in d:
+            rd, rc = d["recovery_time_after_disturbance"], c["recovery_time_after_disturbance"]
+            claim(
+                "A3",
+                "both recover from the 50-55 s disturbance, consensus slower",
+                np.isfinite(rd) and np.isfinite(rc) and rc > rd,
+                f"recovery after 55 s: DMPC {rd:.1f} s, consensus {rc:.1f} s",
+            )
+        claim(
+            "A4",
+            "DMPC inputs stay within [-1, 1] and are smaller than the consensus inputs",
+            d["peak_abs_u"] <= 1.0 + 1e-9 and d["rms_u"] < c["rms_u"],
+            f"peak |u| DMPC {d['peak_abs_u']:.2f} vs consensus {c['peak_abs_u']:.2f}; RMS u "
+            f"{d['rms_u']:.3f} vs {c['rms_u']:.3f} m/s^2",
+        )
+    if b:
+        claim(
+            "B1",
+            "bases avoid both obstacles and return to their paths",
+            b["collision_steps"] == 0 and b["rms_base_error_after_15s"] < 5 * TOL,
+            f"{b['collision_steps']} contact steps, RMS base error after 15 s "
+            f"{100 * b['rms_base_error_after_15s']:.2f} cm",
+        )
+        claim(
+            "B2",
+            "EEs keep the rigid structure and the object is delivered",
+            b["delivered"] and b["rms_ee_error_after_15s"] < 5 * TOL,
+            f"delivered {b['delivered']}, RMS EE error after 15 s "
+            f"{100 * b['rms_ee_error_after_15s']:.2f} cm",
+        )
+        claim(
+            "B3",
+            "path parameters synchronise within about 10 s",
+            b["max_sync_error_after_10s"] < 0.05,
+            f"largest EE |sigma_i - sigma_j| after 10 s: {b['max_sync_error_after_10s']:.3f}",
+        )
+    return claims
+
+
+# -- output ---------------------------------------------------------------------------------
+COLUMNS = [
+    ("rms_ee_error_after_15s", "RMS EE err >15 s [cm]", 100),
+    ("rms_base_error_after_15s", "RMS base err >15 s [cm]", 100),
+    ("rms_ee_vel_error_after_15s", "RMS EE vel err [cm/s]", 100),
+    ("settling_time", "settling [s]", 1),
+    ("peak_abs_u", "peak abs u", 1),
+    ("time_outside_bounds", "time outside bounds", 1),
+    ("recovery_time_after_disturbance", "recovery [s]", 1),
+    ("peak_internal_force", "peak F_int [N]", 1),
+    ("collision_steps", "collisions", 1),
+    ("delivered", "delivered", 1),
+]
+
+
+def markdown_table(results: dict) -> str:
+    head = (
+        "| backend | scenario | controller | " + " | ".join(name for _, name, _ in COLUMNS) + " |"
+    )
+    rows = [head, "|" + " --- |" * (3 + len(COLUMNS))]
+    for (backend, scenario, ctrl), m in sorted(results.items()):
+        cells = []
+        for key, _, scale in COLUMNS:
+            v = m.get(key)
+            cells.append(
+                "-" if v is None else (str(v) if isinstance(v, (bool, int)) else f"{scale * v:.3g}")
+            )
+        rows.append(f"| {backend} | {scenario} | {ctrl} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def claims_table(claims: list[dict]) -> str:
+    rows = ["| backend | id | claim | held | measured |", "| --- | --- | --- | --- | --- |"]
+    rows += [
+        f"| {c['backend']} | {c['id']} | {c['claim']} | {'held' if c['held'] else 'NOT held'} | "
+        f"{c['measured']} |"
+        for c in claims
+    ]
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--backends", nargs="+", default=["ideal", "pybullet"], choices=["ideal", "pybullet"]
+    )
+    parser.add_argument("--out", default="outputs/reproduction")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="simulated seconds per run (default: full)"
+    )
+    parser.add_argument(
+        "--no-video", action="store_true", help="skip the MP4 of PyBullet Example B"
+    )
+    parser.add_argument(
+        "--controllers", nargs="+", default=["dmpc", "consensus"], choices=["dmpc", "consensus"]
+    )
+    args = parser.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, claims, written = {}, [], []
+    for backend in args.backends:
+        traces = {}
+        for scenario, ctrls in (
+            ("example_a", args.controllers),
+            ("example_b", [c for c in args.controllers if c == "dmpc"] or args.controllers[:1]),
+        ):
+            for ctrl in ctrls:
+                video = None
+                if backend == "pybullet" and scenario == "example_b" and not args.no_video:
+                    from nmm_envs.render.video import VideoRecorder
+
+                    video = VideoRecorder(out / "example_b_pybullet.mp4", fps=2)
+                try:
+                    tr = run_episode(scenario, ctrl, backend, duration=args.duration, video=video)
+                finally:
+                    if video is not None:
+                        video.close()
+                        written.append(
+                            video.path if hasattr(video, "path") else out / "example_b_pybullet.mp4"
+                        )
+                traces[(scenario, ctrl)] = tr
+                results[(backend, scenario, ctrl)] = metrics(tr, SCENARIOS[scenario]().u_max)
+        for scenario in ("example_a", "example_b"):
+            runs = [tr for (s, _), tr in traces.items() if s == scenario]
+            if not runs:
+                continue
+            sc = SCENARIOS[scenario]()
+            tag = f"{scenario}_{backend}"
+            for tr in runs:
+                written.append(
+                    plots.trajectory_figure(tr, sc, out / f"{tag}_{tr.controller}_trajectories.png")
+                )
+            written.append(plots.error_figure(runs, "position", out / f"{tag}_tracking_errors.png"))
+            written.append(plots.error_figure(runs, "velocity", out / f"{tag}_velocity_errors.png"))
+            written.append(
+                plots.neighbour_figure(
+                    runs, "position", out / f"{tag}_neighbour_position_errors.png"
+                )
+            )
+            written.append(
+                plots.neighbour_figure(
+                    runs, "velocity", out / f"{tag}_neighbour_velocity_errors.png"
+                )
+            )
+            written.append(plots.sync_figure(runs, out / f"{tag}_sync_errors.png"))
+            written.append(plots.input_figure(runs, sc.u_max, out / f"{tag}_inputs.png"))
+        claims += check_claims(results, backend)
+    table, claim_md = markdown_table(results), claims_table(claims)
+    (out / "metrics.md").write_text(
+        "# Reproduction metrics\n\n" + table + "\n\n## Claims\n\n" + claim_md + "\n"
+    )
+    (out / "metrics.json").write_text(
+        json.dumps(
+            {
+                "runs": [
+                    {"backend": b, "scenario": s, "controller": c, **m}
+                    for (b, s, c), m in results.items()
+                ],
+                "claims": claims,
+            },
+            indent=2,
+            default=float,
+        )
+    )
+    print(table)
+    print()
+    print(claim_md)
+    print(f"\nwrote {len(written) + 2} files to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
