@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+import importlib
 import pickle
+import types
 import warnings
 
 import gymnasium
@@ -12,7 +15,6 @@ import pytest
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test
 
 import nmm_envs  # noqa: F401  (registers the ids)
-from nmm_envs.envs import example_a_v0
 from nmm_envs.envs.coop_transport import CoopTransportEnv
 from nmm_envs.registration import GYMNASIUM_IDS, PETTINGZOO_IDS
 
@@ -53,8 +55,15 @@ def test_aec_api(env_id, backend):
     env.close()
 
 
-def test_max_cycles():
-    max_cycles_test(example_a_v0)
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("env_id", sorted(PETTINGZOO_IDS))
+def test_max_cycles(env_id, backend):
+    module = importlib.import_module(PETTINGZOO_IDS[env_id])
+    bound = types.SimpleNamespace(
+        parallel_env=functools.partial(module.parallel_env, backend=backend),
+        env=functools.partial(module.env, backend=backend),
+    )
+    max_cycles_test(bound)
 
 
 def _rollout(seed: int, backend: str, steps: int = 200):
@@ -306,7 +315,7 @@ def _no_gui(env_fn):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("env_id", ["nmm_envs/ExampleA-v0", "nmm_envs/ExampleB-v0"])
+@pytest.mark.parametrize("env_id", sorted(PETTINGZOO_IDS))
 def test_render_rgb_array(env_id, backend):
     from pettingzoo.test import render_test
 
