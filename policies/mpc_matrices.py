@@ -1,0 +1,234 @@
+r"""Constant algebra of the distributed MPC (paper eqs. 28, 32, 33, Lemma 1, Theorem 1).
+
+Everything here is built once per controller; nothing depends on the observations.
+
+Model (eq. 28)
+--------------
+Per agent and per space the output (EE, or base look-ahead point) is a planar double
+integrator sampled with period ``T`` (s) under a zero-order hold:
+
+    x(k+1) = h x(k) + p u(k),   h = [[I, T I], [0, I]],   p = [[T^2/2 I], [T I]],
+
+with ``x = [X, X_dot]`` (m, m/s) and ``u`` the commanded acceleration (m/s^2). The reference is
+a node trajectory ``x_r``; the error state ``l = x - x_r`` obeys the same recursion plus the
+(previewed) reference increments, which the prediction carries in a free response.
+
+Prediction (eq. 32)
+-------------------
+Stacking ``l_bar = [l(k+1); ...; l(k+M)]`` (4M) and ``u_bar = [u(k); ...; u(k+N-1)]`` (2N),
+with the inputs after the control horizon held at the last one (``u(k+m) = u(k+N-1)`` for
+``m >= N``),
+
+    l_bar = S_x x(k) + S_u u_bar - D_r(k+1),
+
+``S_x = [h; h^2; ...; h^M]`` (4M x 4) and ``S_u`` (4M x 2N) block lower triangular; column
+block ``N-1`` collects every held copy of the last input.
+
+Path parameter (eq. 33, under the env's law)
+--------------------------------------------
+The env advances ``sigma(k+1) = sigma(k) + clip(T v_s - gamma Z dl(k))`` with ``dl = node -
+robot = -l`` and ``Z = [w_pos t', w_vel t']`` (t the unit baseline tangent). Linearised and
+unclipped, ``sigma(k+j+1) = sigma(k+j) + T v_s + gamma z' l(k+j)`` with ``z = Z'`` (4,). So
+
+    sigma(k+j) = sigma(k) + j T v_s + gamma z' l(k) + gamma z' sum_{m=1}^{j-1} l(k+m),
+
+i.e. ``sigma_bar = [sigma(k+1) .. sigma(k+J)] = s_0 + S_l l_bar`` with ``S_l`` (J x 4M)
+strictly block lower triangular with blocks ``gamma z'`` (:func:`path_parameter_matrix`).
+``J = M`` rows enter the cost; one more row (``J = M + 1``) gives the sequence an agent sends to
+its neighbours (the receiver, one step later, needs ``sigma(k+2) .. sigma(k+M+1)``).
+
+Terminal weight (Lemma 1, Theorem 1)
+------------------------------------
+``kappa`` is the discrete LQR gain of ``(h, p, Q, R)`` (``u = kappa l``; from the stabilising
+solution ``P`` of the discrete algebraic Riccati equation). ``Q_M`` solves the Lyapunov equation
+of the closed loop ``A_k = h + p kappa`` with a margin ``eps > 0``:
+
+    A_k' Q_M A_k - Q_M + (1 + eps) (Q + kappa' R kappa) = 0,
+
+so that (its solution is ``(1 + eps) P``)
+
+    F = Q_M - Q - kappa' R kappa - A_k' Q_M A_k = eps (Q + kappa' R kappa)  > 0,
+
+which is Lemma 1's decrease ``|A_k l|^2_QM - |l|^2_QM <= -|l|^2_Q - |kappa l|^2_R`` with slack
+``|l|^2_F``. Theorem 1's synchronisation bound (eq. 43) for a team of ``L`` robots is
+``sqrt(lambda_min(F) / ((L - 1) lambda_max(Q_M)))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+__all__ = [
+    "TerminalWeight",
+    "double_integrator",
+    "path_parameter_matrix",
+    "prediction_matrices",
+    "terminal_weight",
+]
+
+
+def double_integrator(T: float, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 28: ``h`` (2 dim x 2 dim) and ``p`` (2 dim x dim) of a sampled double integrator.
+
+    Parameters
+    ----------
+    T : float
+        Sampling period, s (> 0).
+    dim : int
+        Spatial dimension (2 for the plane).
+    """
+    if not (np.isfinite(T) and T > 0):
+        raise ValueError(f"T must be positive and finite, got {T!r}")
+    eye = np.eye(dim)
+    zero = np.zeros((dim, dim))
+    h = np.block([[eye, T * eye], [zero, eye]])
+    p = np.vstack([0.5 * T * T * eye, T * eye])
+    return h, p
+
+
+def prediction_matrices(h: np.ndarray, p: np.ndarray, M: int, N: int):
+    """Eq. 32: ``S_x`` (nx M x nx) and ``S_u`` (nx M x nu N), inputs held after ``N``.
+
+    Parameters
+    ----------
+    h : ndarray (nx, nx)
+    p : ndarray (nx, nu)
+    M : int
+        Prediction horizon, steps (>= 1).
+    N : int
+        Control horizon, steps (1 <= N <= M).
+
+    Returns
+    -------
+    S_x, S_u : ndarray
+        Row block ``j`` (0-based) predicts ``x(k+j+1)``.
+    """
+    if not (int(M) == M >= 1 and int(N) == N and 1 <= N <= M):
+        raise ValueError(f"need integers 1 <= N <= M, got M={M!r}, N={N!r}")
+    M, N = int(M), int(N)
+    nx, nu = p.shape
+    S_x = np.zeros((nx * M, nx))
+    S_u = np.zeros((nx * M, nu * N))
+    power = np.eye(nx)
+    G = np.zeros((nx, nu * N))  # x(k+j+1) = h^{j+1} x(k) + G u_bar
+    for j in range(M):
+        G = h @ G
+        b = min(j, N - 1)
+        G[:, nu * b : nu * (b + 1)] += p
+        power = h @ power
+        S_x[nx * j : nx * (j + 1)] = power
+        S_u[nx * j : nx * (j + 1)] = G
+    return S_x, S_u
+
+
+def path_parameter_matrix(z: np.ndarray, M: int, rows: int) -> np.ndarray:
+    """Eq. 33: ``S_l`` (rows x nx M), ``sigma(k+j) - s_0(j) = sum_{m=1}^{j-1} z' l(k+m)``.
+
+    Parameters
+    ----------
+    z : ndarray (..., nx)
+        ``gamma Z'`` per problem (sigma per unit error; a leading axis stacks problems).
+    M : int
+        Prediction horizon (``l_bar`` holds ``l(k+1) .. l(k+M)``).
+    rows : int
+        Number of predicted path parameters ``sigma(k+1) .. sigma(k+rows)`` (<= M + 1).
+
+    Returns
+    -------
+    ndarray (..., rows, nx M)
+    """
+    z = np.asarray(z, dtype=float)
+    nx = z.shape[-1]
+    if not 1 <= rows <= M + 1:
+        raise ValueError(f"rows must lie in [1, M + 1], got {rows}")
+    mask = np.tril(np.ones((rows, M)), -1)  # row j (sigma(k+j+1)) uses l(k+1) .. l(k+j)
+    out = mask[..., :, :, None] * z[..., None, None, :]
+    return out.reshape(z.shape[:-1] + (rows, M * nx))
+
+
+@dataclass(frozen=True)
+class TerminalWeight:
+    """Lemma 1's terminal ingredients for one space (see the module docstring).
+
+    Attributes
+    ----------
+    kappa : ndarray (nu, nx)
+        LQR feedback gain, ``u = kappa l`` (m/s^2 per unit error).
+    Q_M : ndarray (nx, nx)
+        Terminal weight.
+    F : ndarray (nx, nx)
+        ``Q_M - Q - kappa' R kappa - (h + p kappa)' Q_M (h + p kappa)`` (positive definite).
+    P : ndarray (nx, nx)
+        Stabilising solution of the discrete algebraic Riccati equation.
+    closed_loop : ndarray (nx, nx)
+        ``h + p kappa``.
+    margin : float
+        The ``eps`` of the Lyapunov right-hand side.
+    """
+
+    kappa: np.ndarray
+    Q_M: np.ndarray
+    F: np.ndarray
+    P: np.ndarray
+    closed_loop: np.ndarray
+    margin: float
+
+    @property
+    def lambda_min_F(self) -> float:
+        """Smallest eigenvalue of F."""
+        return float(np.linalg.eigvalsh(self.F)[0])
+
+    @property
+    def lambda_max_QM(self) -> float:
+        """Largest eigenvalue of Q_M."""
+        return float(np.linalg.eigvalsh(self.Q_M)[-1])
+
+    def sync_bound(self, n_robots: int) -> float:
+        """Eq. 43: ``sqrt(lambda_min(F) / ((L - 1) lambda_max(Q_M)))`` (inf for one robot)."""
+        if n_robots <= 1:
+            return float("inf")
+        return float(np.sqrt(self.lambda_min_F / ((n_robots - 1) * self.lambda_max_QM)))
+
+    def input_admissible_level(self, u_max: float) -> float:
+        """Largest ``alpha`` with ``|kappa l|_inf <= u_max`` on ``{l : l' Q_M l <= alpha}``."""
+        rows = np.einsum("ij,jk,ik->i", self.kappa, np.linalg.inv(self.Q_M), self.kappa)
+        return float(u_max**2 / rows.max())
+
+
+def terminal_weight(h, p, Q, R, margin: float = 0.1) -> TerminalWeight:
+    """Lemma 1: LQR gain and the Lyapunov terminal weight with margin ``eps`` (> 0).
+
+    Parameters
+    ----------
+    h, p : ndarray
+        Eq. 28 matrices (nx x nx, nx x nu).
+    Q : ndarray (nx, nx)
+        Stage weight of the error state (positive definite).
+    R : ndarray (nu, nu)
+        Input weight (positive definite).
+    margin : float
+        ``eps``: the Lyapunov right-hand side is ``(1 + eps)(Q + kappa' R kappa)``.
+
+    Returns
+    -------
+    TerminalWeight
+    """
+    if not (np.isfinite(margin) and margin > 0):
+        raise ValueError(f"margin must be positive and finite, got {margin!r}")
+    Q = np.asarray(Q, dtype=float)
+    R = np.asarray(R, dtype=float)
+    for name, W in (("Q", Q), ("R", R)):
+        if not np.allclose(W, W.T) or np.linalg.eigvalsh(W)[0] <= 0:
+            raise ValueError(f"{name} must be symmetric positive definite")
+    P = scipy.linalg.solve_discrete_are(h, p, Q, R)
+    kappa = -np.linalg.solve(R + p.T @ P @ p, p.T @ P @ h)
+    Ak = h + p @ kappa
+    stage = Q + kappa.T @ R @ kappa
+    Q_M = scipy.linalg.solve_discrete_lyapunov(Ak.T, (1.0 + margin) * stage)
+    Q_M = 0.5 * (Q_M + Q_M.T)
+    F = Q_M - stage - Ak.T @ Q_M @ Ak
+    F = 0.5 * (F + F.T)
+    return TerminalWeight(kappa, Q_M, F, P, Ak, float(margin))
