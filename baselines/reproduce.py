@@ -80,7 +80,15 @@ def metrics(tr: Trace, u_max: float) -> dict:
             np.abs(tr.sync_errors("ee")[tr.t > 10.0]).max(initial=0.0)
         ),
         "compute_ms_per_step": 1e3 * float(np.mean(tr.compute_time)),
+        "duration": float(tr.t[-1]),
     }
+    if tr.scenario == "example_b":  # the path switch: corners at sigma 30 and 40, blended +-3
+        ee_max = ee_p.max(axis=1)
+        for name, lo, hi in (("before", 15.0, 27.0), ("during", 27.0, 45.0), ("after", 50.0, 60.0)):
+            window = (tr.t >= lo) & (tr.t < hi)
+            out[f"max_ee_error_{name}_switch"] = (
+                float(ee_max[window].max()) if window.any() else float("nan")
+            )
     if tr.scenario == "example_a" and tr.t[-1] > 55.0:
         out["recovery_time_after_disturbance"] = recovery_time(tr, 55.0, 100.0)
     return out
@@ -88,12 +96,24 @@ def metrics(tr: Trace, u_max: float) -> dict:
 
 # -- claims ---------------------------------------------------------------------------------
 def check_claims(results: dict, backend: str) -> list[dict]:
-    """The paper's claims (DESIGN.md "Reproduction targets") on one backend's runs."""
+    """The paper's claims (DESIGN.md "Reproduction targets") on one backend's runs.
+
+    A claim whose time window the runs do not cover (``--duration`` shortened them) is
+    reported as not evaluated rather than judged.
+    """
     claims = []
 
-    def claim(cid, text, held, measured):
+    def claim(cid, text, runs, needs, held, measured):
+        if min(r["duration"] for r in runs) < needs - 0.05:
+            held, measured = None, f"not evaluated: needs {needs:.0f} s of simulation"
         claims.append(
-            {"backend": backend, "id": cid, "claim": text, "held": bool(held), "measured": measured}
+            {
+                "backend": backend,
+                "id": cid,
+                "claim": text,
+                "held": None if held is None else bool(held),
+                "measured": measured,
+            }
         )
 
     d, c, b = (
@@ -104,6 +124,8 @@ def check_claims(results: dict, backend: str) -> list[dict]:
         claim(
             "A1",
             "DMPC tracking and velocity errors converge to zero quickly (below 1 cm within 15 s)",
+            [d],
+            20.0,
             d["settling_time"] <= 15.0 and d["rms_ee_vel_error_after_15s"] < TOL,
             f"settling {d['settling_time']:.1f} s, RMS EE/base error after 15 s "
             f"{100 * d['rms_ee_error_after_15s']:.2f}/{100 * d['rms_base_error_after_15s']:.2f} cm",
@@ -111,21 +133,27 @@ def check_claims(results: dict, backend: str) -> list[dict]:
         claim(
             "A2",
             "consensus oscillates and settles at a non-zero error within 15 s",
+            [c],
+            20.0,
             c["rms_ee_error_after_15s"] >= TOL or c["rms_base_error_after_15s"] >= TOL,
             f"consensus RMS EE/base error after 15 s {100 * c['rms_ee_error_after_15s']:.2f}/"
             f"{100 * c['rms_base_error_after_15s']:.2f} cm, settling {c['settling_time']:.1f} s",
         )
-        if "recovery_time_after_disturbance" in d:
-            rd, rc = d["recovery_time_after_disturbance"], c["recovery_time_after_disturbance"]
-            claim(
-                "A3",
-                "both recover from the 50-55 s disturbance, consensus slower",
-                np.isfinite(rd) and np.isfinite(rc) and rc > rd,
-                f"recovery after 55 s: DMPC {rd:.1f} s, consensus {rc:.1f} s",
-            )
+        rd = d.get("recovery_time_after_disturbance", float("nan"))
+        rc = c.get("recovery_time_after_disturbance", float("nan"))
+        claim(
+            "A3",
+            "both recover from the 50-55 s disturbance, consensus slower",
+            [d, c],
+            70.0,
+            np.isfinite(rd) and np.isfinite(rc) and rc > rd,
+            f"recovery after 55 s: DMPC {rd:.1f} s, consensus {rc:.1f} s",
+        )
         claim(
             "A4",
             "DMPC inputs stay within [-1, 1] and are smaller than the consensus inputs",
+            [d, c],
+            0.0,
             d["peak_abs_u"] <= 1.0 + 1e-9 and d["rms_u"] < c["rms_u"],
             f"peak |u| DMPC {d['peak_abs_u']:.2f} vs consensus {c['peak_abs_u']:.2f}; RMS u "
             f"{d['rms_u']:.3f} vs {c['rms_u']:.3f} m/s^2",
@@ -134,6 +162,8 @@ def check_claims(results: dict, backend: str) -> list[dict]:
         claim(
             "B1",
             "bases avoid both obstacles and return to their paths",
+            [b],
+            45.0,
             b["collision_steps"] == 0 and b["rms_base_error_after_15s"] < 5 * TOL,
             f"{b['collision_steps']} contact steps, RMS base error after 15 s "
             f"{100 * b['rms_base_error_after_15s']:.2f} cm",
@@ -141,6 +171,8 @@ def check_claims(results: dict, backend: str) -> list[dict]:
         claim(
             "B2",
             "EEs keep the rigid structure and the object is delivered",
+            [b],
+            150.0,
             b["delivered"] and b["rms_ee_error_after_15s"] < 5 * TOL,
             f"delivered {b['delivered']}, RMS EE error after 15 s "
             f"{100 * b['rms_ee_error_after_15s']:.2f} cm",
@@ -148,8 +180,22 @@ def check_claims(results: dict, backend: str) -> list[dict]:
         claim(
             "B3",
             "path parameters synchronise within about 10 s",
+            [b],
+            15.0,
             b["max_sync_error_after_10s"] < 0.05,
             f"largest EE |sigma_i - sigma_j| after 10 s: {b['max_sync_error_after_10s']:.3f}",
+        )
+        before, during, after = (
+            b.get(f"max_ee_error_{w}_switch", float("nan")) for w in ("before", "during", "after")
+        )
+        claim(
+            "B4",
+            "EE tracking errors grow during the path switch and recover",
+            [b],
+            60.0,
+            during > before and after < during,
+            f"max EE error before / during / after the switch (sigma 27-43 here, the paper's "
+            f"85-115 s): {100 * before:.2f} / {100 * during:.2f} / {100 * after:.2f} cm",
         )
     return claims
 
@@ -187,9 +233,9 @@ def markdown_table(results: dict) -> str:
 
 def claims_table(claims: list[dict]) -> str:
     rows = ["| backend | id | claim | held | measured |", "| --- | --- | --- | --- | --- |"]
+    verdict = {True: "held", False: "NOT held", None: "n/a"}
     rows += [
-        f"| {c['backend']} | {c['id']} | {c['claim']} | {'held' if c['held'] else 'NOT held'} | "
-        f"{c['measured']} |"
+        f"| {c['backend']} | {c['id']} | {c['claim']} | {verdict[c['held']]} | {c['measured']} |"
         for c in claims
     ]
     return "\n".join(rows)
