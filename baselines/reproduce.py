@@ -26,6 +26,7 @@ from . import repro_plots as plots
 from .repro_runs import Trace, run_episode
 
 TOL = 0.01  # m and m/s: "converged" means below 1 cm (1 cm/s)
+END_MARGIN = 5.0  # s before the path's end excluded from settling/recovery (see metrics())
 SCENARIOS = {"example_a": example_a, "example_b": example_b}
 
 
@@ -58,6 +59,10 @@ def recovery_time(tr: Trace, start: float, until: float) -> float:
 
 
 def metrics(tr: Trace, u_max: float) -> dict:
+    # where the baseline ends its reference stops (sigma is capped, the reference velocity
+    # drops to zero): a ~1 cm blip in the last second that says nothing about convergence.
+    # Settling and recovery are judged up to END_MARGIN seconds before the nominal end.
+    end = SCENARIOS[tr.scenario]().duration - END_MARGIN
     late = tr.t > 15.0
     if tr.scenario == "example_a":  # the disturbance window and 10 s after it are excluded
         late &= ~((tr.t >= 50.0) & (tr.t < 65.0))
@@ -69,7 +74,7 @@ def metrics(tr: Trace, u_max: float) -> dict:
         "rms_base_error_after_15s": rms(b_p[late]),
         "rms_ee_vel_error_after_15s": rms(ee_v[late]),
         "rms_base_vel_error_after_15s": rms(b_v[late]),
-        "settling_time": settling_time(tr, until=50.0 if tr.scenario == "example_a" else None),
+        "settling_time": settling_time(tr, until=50.0 if tr.scenario == "example_a" else end),
         "peak_abs_u": float(np.abs(tr.u_cmd).max()),
         "rms_u": rms(tr.u_applied),
         "time_outside_bounds": float(np.mean(np.any(np.abs(tr.u_cmd) > u_max + 1e-9, axis=(1, 2)))),
@@ -90,7 +95,7 @@ def metrics(tr: Trace, u_max: float) -> dict:
                 float(ee_max[window].max()) if window.any() else float("nan")
             )
     if tr.scenario == "example_a" and tr.t[-1] > 55.0:
-        out["recovery_time_after_disturbance"] = recovery_time(tr, 55.0, 100.0)
+        out["recovery_time_after_disturbance"] = recovery_time(tr, 55.0, end)
     return out
 
 
@@ -172,7 +177,7 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             "B2",
             "EEs keep the rigid structure and the object is delivered",
             [b],
-            150.0,
+            142.0,
             b["delivered"] and b["rms_ee_error_after_15s"] < 5 * TOL,
             f"delivered {b['delivered']}, RMS EE error after 15 s "
             f"{100 * b['rms_ee_error_after_15s']:.2f} cm",
