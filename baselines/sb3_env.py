@@ -1,0 +1,323 @@
+"""PettingZoo -> stable-baselines3 glue: one shared policy for every agent, or the joint view.
+
+Parameter sharing (``mode="shared"``): :class:`SharedAgentVecEnv` is an SB3
+:class:`~stable_baselines3.common.vec_env.VecEnv` whose *slots* are the agents of one or more
+PettingZoo parallel envs, ordered env by env and, inside an env, by agent index (slot
+``e * n + i`` is agent ``nmm_i`` of env ``e``). One SB3 policy then acts for every agent, and a
+``(num_envs, obs_size)`` batch is a stack of whole teams, the convention of
+:meth:`policies.base.Policy.predict`. SB3 counts one timestep per slot, so in shared mode
+``total_timesteps`` counts *agent* transitions (team steps times team size).
+
+Why an adapter of our own rather than SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
+``concat_vec_envs_v1``: it is one short file with no extra dependency; it handles our shared
+termination explicitly (every agent ends on the same step; anything else is an error rather
+than silently padded); it keeps the terminal observation SB3 needs for bootstrapping truncated
+episodes (``info["terminal_observation"]``, ``info["TimeLimit.truncated"]``); and it writes
+SB3's Monitor record (``info["episode"] = {"r", "l", "t"}``) per agent while moving the env's
+own episode summary, which also lives under ``"episode"``, to ``info["episode_summary"]`` —
+SB3 would otherwise read the summary as a Monitor record.
+
+The centralised view (``mode="central"``) is the Gymnasium env
+:class:`~nmm_envs.envs.central.CentralTransportEnv` (joint observation ``n * size``, joint
+action ``4 n``, team-mean reward) in a ``DummyVecEnv`` of ``Monitor``-wrapped copies.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import gymnasium
+import numpy as np
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+
+from nmm_envs.envs.central import CentralTransportEnv
+from nmm_envs.envs.coop_transport import CoopTransportEnv
+
+__all__ = [
+    "SharedAgentVecEnv",
+    "VecTransformObservation",
+    "env_kwargs",
+    "make_central_vec_env",
+    "make_shared_vec_env",
+]
+
+
+def env_kwargs(
+    scenario: str,
+    backend: str = "ideal",
+    max_cycles: int | None = None,
+    init_noise: float = 0.0,
+    n_robots: int = 3,
+    preview_horizon: int = 5,
+    obstacle_slots: int = 4,
+) -> dict:
+    """Keyword arguments of :class:`CoopTransportEnv` for a scenario name of the CLI.
+
+    Parameters
+    ----------
+    scenario : str
+        ``"example_a"``, ``"example_b"``, ``"procedural:SEED"`` (one fixed procedural scenario)
+        or ``"procedural"`` (a new scenario of ``n_robots`` robots at every reset, as
+        ``nmm_envs/Procedural-v0``).
+    backend, max_cycles, init_noise, preview_horizon, obstacle_slots
+        Passed through to the env.
+    n_robots : int
+        Team size of the ``"procedural"`` family (ignored otherwise).
+
+    Returns
+    -------
+    dict
+        The env's keyword arguments (without ``action_format``).
+    """
+    kwargs = dict(
+        backend=backend,
+        max_cycles=max_cycles,
+        init_noise=init_noise,
+        preview_horizon=preview_horizon,
+        obstacle_slots=obstacle_slots,
+    )
+    if scenario == "procedural":
+        from nmm_envs.task.procedural import ProceduralConfig
+
+        kwargs.update(procedural=True, procedural_config=ProceduralConfig(n_robots=n_robots))
+    else:
+        kwargs["scenario"] = scenario
+    return kwargs
+
+
+class SharedAgentVecEnv(VecEnv):
+    """SB3 vector env over the agents of PettingZoo parallel envs (parameter sharing).
+
+    Parameters
+    ----------
+    envs : sequence of pettingzoo.ParallelEnv
+        Envs with the same agents, the same ``Box`` observation space and the same ``Box``
+        action space for every agent. All agents of an env must end their episode on the same
+        step (true of :class:`CoopTransportEnv`). An env whose ``action_format`` is ``"dict"``
+        gets its flat 4-vectors split into ``{"task", "null"}``.
+
+    Notes
+    -----
+    Finished episodes are reset automatically (SB3's convention): the observation returned on
+    the last step is the first of the next episode, the last one is in
+    ``info["terminal_observation"]``. Seeds given to :meth:`seed` apply to the next
+    :meth:`reset`: env ``e`` is reset with ``seed + e``; later automatic resets are unseeded
+    (each env's generator runs on).
+    """
+
+    def __init__(self, envs: Sequence):
+        envs = list(envs)
+        if not envs:
+            raise ValueError("SharedAgentVecEnv needs at least one env")
+        self.envs = envs
+        self.agents = list(envs[0].possible_agents)
+        self.n_agents = len(self.agents)
+        obs_space = envs[0].observation_space(self.agents[0])
+        act_space = self._flat_action_space(envs[0])
+        for env in envs:
+            if list(env.possible_agents) != self.agents:
+                raise ValueError(
+                    f"all envs need the same agents; got {env.possible_agents} and {self.agents}"
+                )
+            for agent in self.agents:
+                if env.observation_space(agent) != obs_space:
+                    raise ValueError(
+                        f"agent {agent} observes {env.observation_space(agent)}, "
+                        f"agent {self.agents[0]} {obs_space}: parameter sharing needs one space"
+                    )
+            if self._flat_action_space(env) != act_space:
+                raise ValueError("all envs and agents need the same action space")
+        if not isinstance(obs_space, gymnasium.spaces.Box):
+            raise ValueError(f"observation spaces must be Box, got {obs_space}")
+        self._env_seeds: list[int | None] = [None] * len(envs)
+        self._returns = np.zeros(len(envs) * self.n_agents)
+        self._lengths = np.zeros(len(envs), dtype=int)
+        self._t0 = time.perf_counter()
+        self._actions = None
+        super().__init__(len(envs) * self.n_agents, obs_space, act_space)
+
+    @staticmethod
+    def _flat_action_space(env) -> gymnasium.spaces.Box:
+        space = env.action_space(env.possible_agents[0])
+        if isinstance(space, gymnasium.spaces.Box):
+            return space
+        if isinstance(space, gymnasium.spaces.Dict) and set(space.spaces) == {"task", "null"}:
+            return gymnasium.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        raise ValueError(
+            f"action space {space} is neither a Box nor nmm_envs' task/null Dict; "
+            "make the env with action_format='flat'"
+        )
+
+    # -- VecEnv API -----------------------------------------------------------------------------
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        if seed is None:
+            seed = int(np.random.default_rng().integers(0, 2**31 - 1))
+        self._env_seeds = [seed + e for e in range(len(self.envs))]
+        return [seed + e for e in range(len(self.envs)) for _ in range(self.n_agents)]
+
+    def reset(self) -> np.ndarray:
+        obs = np.zeros((self.num_envs, *self.observation_space.shape), np.float32)
+        for e, env in enumerate(self.envs):
+            team, _ = env.reset(seed=self._env_seeds[e])
+            obs[self._slots(e)] = self._stack(team)
+        self._env_seeds = [None] * len(self.envs)
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self._t0 = time.perf_counter()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        n = self.n_agents
+        obs = np.zeros((self.num_envs, *self.observation_space.shape), np.float32)
+        rewards = np.zeros(self.num_envs, np.float32)
+        dones = np.zeros(self.num_envs, dtype=bool)
+        infos: list[dict] = [{} for _ in range(self.num_envs)]
+        for e, env in enumerate(self.envs):
+            act = self._actions[self._slots(e)]
+            team_obs, rew, terms, truncs, team_infos = env.step(
+                {a: self._format(env, act[i]) for i, a in enumerate(self.agents)}
+            )
+            self._lengths[e] += 1
+            ended = [bool(terms.get(a, False) or truncs.get(a, False)) for a in self.agents]
+            if any(ended) and not all(ended):
+                raise RuntimeError(
+                    "SharedAgentVecEnv needs every agent to end its episode on the same step; "
+                    f"got ended={dict(zip(self.agents, ended, strict=True))}"
+                )
+            for i, a in enumerate(self.agents):
+                s = e * n + i
+                rewards[s] = rew[a]
+                self._returns[s] += rew[a]
+                info = dict(team_infos.get(a, {}))
+                if "episode" in info:
+                    info["episode_summary"] = info.pop("episode")
+                infos[s] = info
+            if all(ended):
+                elapsed = round(time.perf_counter() - self._t0, 6)
+                for i, a in enumerate(self.agents):
+                    s = e * n + i
+                    infos[s]["terminal_observation"] = np.asarray(team_obs[a], np.float32)
+                    infos[s]["TimeLimit.truncated"] = bool(truncs[a] and not terms[a])
+                    infos[s]["episode"] = {
+                        "r": float(self._returns[s]),
+                        "l": int(self._lengths[e]),
+                        "t": elapsed,
+                    }
+                    self._returns[s] = 0.0
+                self._lengths[e] = 0
+                dones[self._slots(e)] = True
+                team_obs, _ = env.reset()
+            obs[self._slots(e)] = self._stack(team_obs)
+        self._actions = None
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list:
+        return [getattr(self.envs[s // self.n_agents], attr_name) for s in self._idx(indices)]
+
+    def set_attr(self, attr_name: str, value, indices=None) -> None:
+        for e in sorted({s // self.n_agents for s in self._idx(indices)}):
+            setattr(self.envs[e], attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list:
+        return [
+            getattr(self.envs[s // self.n_agents], method_name)(*method_args, **method_kwargs)
+            for s in self._idx(indices)
+        ]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._idx(indices)]
+
+    def get_images(self) -> list:
+        return [None for _ in range(self.num_envs)]
+
+    # -- helpers --------------------------------------------------------------------------------
+    def _idx(self, indices) -> list[int]:
+        # VecEnv.__init__ asks for render_mode before num_envs is set
+        total = getattr(self, "num_envs", len(self.envs) * self.n_agents)
+        if indices is None:
+            return list(range(total))
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+    def _slots(self, e: int) -> slice:
+        return slice(e * self.n_agents, (e + 1) * self.n_agents)
+
+    def _stack(self, team: dict) -> np.ndarray:
+        return np.stack([np.asarray(team[a], np.float32) for a in self.agents])
+
+    @staticmethod
+    def _format(env, vec: np.ndarray):
+        if getattr(env, "action_format", "flat") == "dict":
+            return {"task": vec[:2], "null": vec[2:]}
+        return vec
+
+
+def make_shared_vec_env(n_envs: int = 1, **kwargs) -> SharedAgentVecEnv:
+    """``n_envs`` flat-action :class:`CoopTransportEnv` (kwargs: :func:`env_kwargs`) as slots."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    return SharedAgentVecEnv(
+        [CoopTransportEnv(action_format="flat", **kwargs) for _ in range(n_envs)]
+    )
+
+
+def make_central_vec_env(n_envs: int = 1, **kwargs) -> DummyVecEnv:
+    """``n_envs`` Monitor-wrapped :class:`CentralTransportEnv` (kwargs: :func:`env_kwargs`)."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+
+    def factory() -> Callable[[], gymnasium.Env]:
+        return lambda: Monitor(CentralTransportEnv(**kwargs))
+
+    return DummyVecEnv([factory() for _ in range(n_envs)])
+
+
+class VecTransformObservation(VecEnvWrapper):
+    """Applies :func:`policies.learned.transform_observation` to a vector env's observations.
+
+    Parameters
+    ----------
+    venv : VecEnv
+        A shared-mode (per-agent observations) or central-mode (joint observations) vector env.
+    layout : ObservationLayout
+        The per-agent observation layout.
+    kind : str
+        The transform (``"none"`` or ``"relative"``); terminal observations are transformed too.
+    """
+
+    def __init__(self, venv: VecEnv, layout, kind: str):
+        from policies.learned import OBS_TRANSFORMS
+
+        if kind not in OBS_TRANSFORMS:
+            raise ValueError(f"unknown observation transform {kind!r}; choose {OBS_TRANSFORMS}")
+        super().__init__(venv)
+        self.layout, self.kind = layout, kind
+
+    def _apply(self, obs: np.ndarray) -> np.ndarray:
+        from policies.learned import transform_observation
+
+        shape = obs.shape
+        per_agent = obs.reshape(*shape[:-1], -1, self.layout.size)
+        return transform_observation(per_agent, self.layout, self.kind).reshape(shape)
+
+    def reset(self) -> np.ndarray:
+        return self._apply(self.venv.reset())
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info in infos:
+            if "terminal_observation" in info:
+                info["terminal_observation"] = self._apply(info["terminal_observation"])
+        return self._apply(obs), rewards, dones, infos

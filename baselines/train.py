@@ -1,0 +1,371 @@
+"""Train PPO or SAC (stable-baselines3) on the cooperative-transport envs.
+
+Two modes:
+
+* ``shared`` (parameter sharing): one policy acts for every agent; the vector env's slots are
+  the agents of ``--n-envs`` PettingZoo envs (:class:`baselines.sb3_env.SharedAgentVecEnv`),
+  each agent is rewarded with its own reward. ``--total-steps`` counts agent transitions.
+* ``central``: one policy on the Gymnasium joint view (``n * size`` observation, ``4 n``
+  action, team-mean reward); ``--total-steps`` counts team steps.
+
+Output directory ``--out``: ``model.zip`` (the final model), ``config.json`` (every CLI
+argument, the spaces, the scenario and observation layout, versions, wall time),
+``model.obs_norm.npz`` with ``--normalize`` (the observation statistics the policy needs at
+inference), ``checkpoints/`` every ``--checkpoint-every`` steps, and ``tb/`` (TensorBoard) when
+tensorboard is installed. Load the result with :class:`policies.learned.LearnedPolicy`.
+
+Examples
+--------
+::
+
+    python -m baselines.train --algo ppo --mode shared --scenario example_a --backend ideal \\
+        --total-steps 150000 --n-envs 4 --max-cycles 200 --out runs/ppo_a
+    python -m baselines.train --algo sac --mode central --scenario procedural --total-steps 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["build_parser", "main", "train"]
+
+ALGOS = ("ppo", "sac")
+MODES = ("shared", "central")
+
+
+def _scenario_arg(value: str) -> str:
+    if value in ("example_a", "example_b", "procedural"):
+        return value
+    if value.startswith("procedural:"):
+        try:
+            int(value.split(":", 1)[1])
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"bad scenario {value!r}: use procedural:SEED with an integer SEED"
+            ) from None
+        return value
+    raise argparse.ArgumentTypeError(
+        f"unknown scenario {value!r}; choose example_a, example_b, procedural or procedural:SEED"
+    )
+
+
+def _positive(value: str) -> int:
+    v = int(value)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return v
+
+
+def _net_arch(value: str) -> list[int]:
+    try:
+        sizes = [int(s) for s in value.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--net-arch takes sizes like 64,64, got {value!r}"
+        ) from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"--net-arch takes positive sizes, got {value!r}")
+    return sizes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI of ``python -m baselines.train``."""
+    p = argparse.ArgumentParser(
+        prog="python -m baselines.train",
+        description="Train PPO/SAC (stable-baselines3) on nmm_envs cooperative transport.",
+    )
+    p.add_argument("--algo", choices=ALGOS, default="ppo")
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default="shared",
+        help="shared: one policy for every agent "
+        "(parameter sharing); central: one policy on the joint Gymnasium view",
+    )
+    p.add_argument(
+        "--scenario",
+        type=_scenario_arg,
+        default="example_a",
+        help="example_a, example_b, procedural:SEED (one scenario) or procedural (a new one "
+        "every reset, as Procedural-v0)",
+    )
+    p.add_argument("--backend", choices=("ideal", "pybullet"), default="ideal")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--total-steps",
+        type=_positive,
+        default=100_000,
+        help="SB3 timesteps: agent transitions in shared mode, team steps in central mode",
+    )
+    p.add_argument("--n-envs", type=_positive, default=1, help="parallel env copies")
+    p.add_argument("--out", type=Path, default=None, help="output dir (default runs/<name>)")
+    p.add_argument(
+        "--max-cycles",
+        type=_positive,
+        default=None,
+        help="episode length in steps (default: the scenario's; shorter helps training)",
+    )
+    p.add_argument("--n-robots", type=_positive, default=3, help="team size of 'procedural'")
+    p.add_argument("--init-noise", type=float, default=0.0, help="std of initial positions, m")
+    p.add_argument("--preview-horizon", type=int, default=5)
+    p.add_argument("--obstacle-slots", type=int, default=4)
+    p.add_argument("--net-arch", type=_net_arch, default=[64, 64], help="hidden sizes, e.g. 64,64")
+    p.add_argument("--learning-rate", type=float, default=3e-4)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--batch-size", type=_positive, default=None, help="PPO 64, SAC 256")
+    p.add_argument("--n-steps", type=_positive, default=256, help="PPO rollout length per slot")
+    p.add_argument("--n-epochs", type=_positive, default=10, help="PPO epochs per rollout")
+    p.add_argument("--ent-coef", type=float, default=0.0, help="PPO entropy coefficient")
+    p.add_argument(
+        "--log-std-init",
+        type=float,
+        default=None,
+        help="initial log std of the Gaussian policy (SB3 default: PPO 0, SAC -3)",
+    )
+    p.add_argument("--buffer-size", type=_positive, default=100_000, help="SAC replay size")
+    p.add_argument("--learning-starts", type=int, default=100, help="SAC warm-up steps")
+    p.add_argument(
+        "--obs-transform",
+        choices=("none", "relative"),
+        default="none",
+        help="relative: zero the features that grow along the path (absolute positions, own "
+        "path parameters, time left; neighbours' path parameters made relative), see "
+        "policies.learned.transform_observation",
+    )
+    p.add_argument(
+        "--normalize",
+        action="store_true",
+        help="VecNormalize observations and rewards (observation stats saved with the model)",
+    )
+    p.add_argument(
+        "--no-norm-reward",
+        action="store_true",
+        help="with --normalize: normalise observations only, not rewards",
+    )
+    p.add_argument(
+        "--checkpoint-every", type=int, default=0, help="save a checkpoint every K steps (0: off)"
+    )
+    p.add_argument("--threads", type=_positive, default=1, help="torch CPU threads")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, auto)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard logging")
+    p.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (0, 1, 2)")
+    return p
+
+
+def _progress_callback(total: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class TqdmCallback(BaseCallback):
+        """A tqdm bar over SB3 timesteps, with the running mean episode reward."""
+
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, unit="step", desc="train", dynamic_ncols=True)
+            self._last_post = 0.0
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            now = time.perf_counter()
+            buf = self.model.ep_info_buffer
+            if buf and now - self._last_post > 1.0:
+                self.bar.set_postfix(ep_rew=f"{np.mean([e['r'] for e in buf]):.1f}")
+                self._last_post = now
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return TqdmCallback()
+
+
+def _checkpoint_callback(every: int, n_slots: int, path: Path):
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    from policies.learned import save_obs_norm
+
+    class Checkpoints(CheckpointCallback):
+        """SB3's CheckpointCallback; also writes the observation statistics with --normalize."""
+
+        def _on_step(self) -> bool:
+            out = super()._on_step()
+            norm = self.model.get_vec_normalize_env()
+            if self.n_calls % self.save_freq == 0 and norm is not None:
+                save_obs_norm(Path(self._checkpoint_path(extension="zip")), norm)
+            return out
+
+    return Checkpoints(save_freq=max(every // n_slots, 1), save_path=str(path), name_prefix="model")
+
+
+def _make_venv(args):
+    from baselines.sb3_env import env_kwargs, make_central_vec_env, make_shared_vec_env
+
+    kwargs = env_kwargs(
+        args.scenario,
+        backend=args.backend,
+        max_cycles=args.max_cycles,
+        init_noise=args.init_noise,
+        n_robots=args.n_robots,
+        preview_horizon=args.preview_horizon,
+        obstacle_slots=args.obstacle_slots,
+    )
+    if args.mode == "shared":
+        venv = make_shared_vec_env(args.n_envs, **kwargs)
+        base = venv.envs[0]
+    else:
+        venv = make_central_vec_env(args.n_envs, **kwargs)
+        base = venv.envs[0].unwrapped.par_env
+    return venv, base
+
+
+def _make_model(args, venv):
+    from stable_baselines3 import PPO, SAC
+
+    tb = None
+    if not args.no_tensorboard and importlib.util.find_spec("tensorboard") is not None:
+        tb = str(args.out / "tb")
+    common = dict(
+        learning_rate=args.learning_rate,
+        gamma=args.gamma,
+        seed=args.seed,
+        device=args.device,
+        verbose=args.verbose,
+        tensorboard_log=tb,
+    )
+    extra = {} if args.log_std_init is None else {"log_std_init": args.log_std_init}
+    if args.algo == "ppo":
+        return PPO(
+            "MlpPolicy",
+            venv,
+            n_steps=args.n_steps,
+            batch_size=args.batch_size or 64,
+            n_epochs=args.n_epochs,
+            ent_coef=args.ent_coef,
+            policy_kwargs=dict(net_arch=dict(pi=args.net_arch, vf=args.net_arch), **extra),
+            **common,
+        )
+    return SAC(
+        "MlpPolicy",
+        venv,
+        buffer_size=args.buffer_size,
+        batch_size=args.batch_size or 256,
+        learning_starts=args.learning_starts,
+        policy_kwargs=dict(net_arch=list(args.net_arch), **extra),
+        **common,
+    )
+
+
+def _versions() -> dict:
+    import stable_baselines3
+    import torch
+
+    import nmm_envs
+
+    return {
+        "nmm_envs": nmm_envs.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def train(argv: list[str] | None = None) -> Path:
+    """Run one training from CLI-style arguments; returns the output directory.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments as on the command line (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    Path
+        The output directory holding ``model.zip`` and ``config.json``.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError(
+            'training needs stable-baselines3 and torch: pip install "nmm_envs[rl]"'
+        ) from exc
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from baselines.sb3_env import VecTransformObservation
+    from policies.learned import save_obs_norm
+
+    if args.out is None:
+        name = args.scenario.replace(":", "_")
+        args.out = Path("runs") / f"{args.algo}_{args.mode}_{name}_{args.backend}_s{args.seed}"
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(args.threads)
+    set_random_seed(args.seed)
+    warnings.filterwarnings("ignore", message="initial state adjusted")
+
+    venv, base = _make_venv(args)
+    if args.obs_transform != "none":
+        venv = VecTransformObservation(venv, base.observation_layout, args.obs_transform)
+    if args.normalize:
+        venv = VecNormalize(
+            venv, norm_obs=True, norm_reward=not args.no_norm_reward, gamma=args.gamma
+        )
+    model = _make_model(args, venv)  # seeds SB3, torch, the action space and the envs
+
+    callbacks = []
+    if not args.no_progress:
+        callbacks.append(_progress_callback(args.total_steps))
+    if args.checkpoint_every > 0:
+        callbacks.append(
+            _checkpoint_callback(args.checkpoint_every, venv.num_envs, args.out / "checkpoints")
+        )
+    start = time.perf_counter()
+    model.learn(total_timesteps=args.total_steps, callback=CallbackList(callbacks))
+    wall = time.perf_counter() - start
+
+    model_path = args.out / "model.zip"
+    model.save(model_path)
+    if args.normalize:
+        save_obs_norm(model_path, venv)
+    layout = base.observation_layout
+    config = {key: (str(v) if isinstance(v, Path) else v) for key, v in sorted(vars(args).items())}
+    config.update(
+        scenario_name=base.scenario.name,
+        n_robots=layout.n,
+        layout={"n": layout.n, "k": layout.k, "H": layout.H, "K": layout.K, "size": layout.size},
+        observation_shape=list(model.observation_space.shape),
+        action_shape=list(model.action_space.shape),
+        num_timesteps=int(model.num_timesteps),
+        team_steps=int(model.num_timesteps // (layout.n if args.mode == "shared" else 1)),
+        wall_time_s=round(wall, 2),
+        steps_per_s=round(model.num_timesteps / max(wall, 1e-9), 1),
+        versions=_versions(),
+        command="python -m baselines.train " + " ".join(argv if argv is not None else sys.argv[1:]),
+        created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    )
+    (args.out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    venv.close()
+    return args.out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: train, print where the model went."""
+    out = train(argv)
+    print(f"saved {out / 'model.zip'} and {out / 'config.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
