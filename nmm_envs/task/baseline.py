@@ -212,6 +212,21 @@ class FunctionBaseline(Baseline):
         out = np.asarray(self._f[i](s), dtype=float)
         return np.broadcast_to(out, s.shape + (2,)).copy()
 
+    def _all(self, s: np.ndarray):
+        # evaluate() has validated s already: call the functions once each, without re-checks
+        shape = s.shape + (2,)
+
+        def call(f, x):
+            out = np.asarray(f(x), dtype=float)
+            return out if out.shape == shape else np.broadcast_to(out, shape).copy()
+
+        pos, d1, d2 = (call(f, s) for f in self._f[:3])
+        if self._f[3] is not None:
+            d3 = call(self._f[3], s)
+        else:
+            d3 = (call(self._f[2], s + self._h) - call(self._f[2], s - self._h)) / (2.0 * self._h)
+        return pos, d1, d2, d3
+
     def position(self, sigma) -> np.ndarray:
         return self._call(0, sigma)
 

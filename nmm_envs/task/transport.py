@@ -284,10 +284,17 @@ class TransportTask:
             Number of action components that had to be clipped.
         """
         sc, refs, law = self.scenario, self._refs, self.path_law
-        dl_ee = law.error(refs.ee.pos, refs.ee.vel, prev.ee_pos, prev.ee_vel)
-        dl_b = law.error(refs.base.pos, refs.base.vel, prev.base_pos, prev.base_vel)
-        self.sigma_ee = np.minimum(law.step(self.sigma_ee, dl_ee, refs.ee.phi), sc.sigma_end)
-        self.sigma_base = np.minimum(law.step(self.sigma_base, dl_b, refs.base.phi), sc.sigma_end)
+        # both structures at once: leading axis [EE, base]
+        dl = law.error(
+            np.stack([refs.ee.pos, refs.base.pos]),
+            np.stack([refs.ee.vel, refs.base.vel]),
+            np.stack([prev.ee_pos, prev.base_pos]),
+            np.stack([prev.ee_vel, prev.base_vel]),
+        )
+        sigma = law.step(
+            np.stack([self.sigma_ee, self.sigma_base]), dl, np.stack([refs.ee.phi, refs.base.phi])
+        )
+        self.sigma_ee, self.sigma_base = np.minimum(sigma, sc.sigma_end)
         self.transform.step(self._near_now)
         self.steps += 1
         self._refs = refs = self._references()
