@@ -153,7 +153,7 @@ def bench_envs(q, per_step, name, envs, passes, use_osqp, rng, rows):
             for mode in ("cold", "warm"):
                 y0 = None if mode == "cold" else y_prev
                 t0 = time.perf_counter()
-                r = prep.solve(c, l, h, y0)
+                r = prep.solve(c, l, h, y0, check=False)  # as the policy calls it
                 res["gpnn"][mode].append((time.perf_counter() - t0) / nq)
                 err["gpnn"] = max(err["gpnn"], float(np.abs(r.u - ref).max()))
                 if mode == "warm":

@@ -95,6 +95,7 @@ class Policy(abc.ABC):
             raise ValueError(
                 f"observations have {obs.shape[1]} entries, the layout has {self.layout.size}"
             )
+        _check_finite(obs)
         actions = self.act_array(obs)
         if self.clip_actions:
             actions = np.clip(actions, -1.0, 1.0)
@@ -110,6 +111,7 @@ class Policy(abc.ABC):
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         obs = obs.reshape(-1, self.layout.size)
+        _check_finite(obs)
         n = self.scenario.n_robots
         if len(obs) % n:
             raise ValueError(
@@ -124,6 +126,12 @@ class Policy(abc.ABC):
             out = np.clip(out, -1.0, 1.0)
         out = out.astype(np.float32)
         return (out[0] if single else out), state
+
+
+def _check_finite(obs: np.ndarray) -> None:
+    if not np.isfinite(obs).all():
+        rows = sorted(set(np.nonzero(~np.isfinite(obs))[0].tolist()))
+        raise ValueError(f"observations contain NaN or inf (rows {rows})")
 
 
 class ZeroPolicy(Policy):

@@ -561,7 +561,8 @@ class DistributedMPC(Policy):
 
     def _solve_gpnn(self, c, lo, hi):
         prep, fresh = self._prepared()
-        res = prep.solve(c, lo, hi, self._y)
+        # the QP data are built here from checked observations: skip the solver's re-checks
+        res = prep.solve(c, lo, hi, self._y, check=False)
         U = res.u
         y = res.y
         status = res.status

@@ -134,7 +134,13 @@ change: :meth:`GPNNSolver.prepare` factorises ``B`` and builds the scaled ``Q`` 
 
 Performance notes
 -----------------
-Everything is numpy: a call costs tens of microseconds of interpreter overhead whatever the
+A solve first evaluates the exact residual at the start point for the whole batch with the
+rank-``nu`` factors of ``Q`` (``Q y + q = Ws z``, ``z = Ws' y - L^-1 c``, ``u = L^-T z``, with
+``Ws = D A L^-T``), which costs ``O(mc nu)`` per problem instead of ``O(mc^2)``; problems that
+already meet the tolerance (a warm start in closed loop, nearly always) are done with 0
+iterations, and only the others are integrated, as a sub-batch. ``solve(..., check=False)``
+skips the input validation for trusted callers and returns exactly the checked path's result.
+Everything is numpy: a call costs ~20 microseconds of interpreter overhead whatever the
 batch size, so the solver pays off for batches (``benchmarks/bench_gpnn.py`` compares it with
 DAQP, quadprog and OSQP). The stacked products are small; threaded BLAS makes them slower and
 erratic on a busy machine, so run with ``OPENBLAS_NUM_THREADS=1`` (the benchmark sets it). With
@@ -151,6 +157,7 @@ Example
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,6 +182,7 @@ _MIN_COMPACT = 16  # compact the working arrays only for at least this many prob
 _CACHE_SIZE = 4096  # pseudo-inverses cached per clamping pattern (shared B, A only)
 _SLIDE_TOL = 1e-9  # relative inconsistency of a singular piece that triggers a ratio step
 _ACT_MARGIN = 1e-12  # relative margin beyond a bound for a row to count as clamped in a jump
+_EINSUM_MIN = 64  # stacked factored products: einsum from this many problems on, else matmul
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,7 +331,9 @@ def _as_float(name: str, x, ndims: tuple[int, ...]) -> np.ndarray:
 
 
 def _check_finite(name: str, arr: np.ndarray) -> None:
-    if not np.isfinite(arr).all():
+    # a sum is finite when every entry is (one fast reduction); when it is not, an entry is not
+    # finite or the sum overflowed, which the exact test tells apart
+    if not math.isfinite(np.add.reduce(arr, axis=None)) and not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf")
 
 
@@ -338,7 +348,12 @@ def _batch_of(name: str, arr: np.ndarray, base_ndim: int, batch: int | None) -> 
 
 
 def _check_bounds(l: np.ndarray, h: np.ndarray) -> None:
-    if (l <= h).all() and (l < np.inf).all() and (h > -np.inf).all():
+    # l <= h rules out NaN; then "l < inf and h > -inf everywhere" is one reduction each
+    if (
+        np.logical_and.reduce(l <= h, axis=None)
+        and (l.size == 0 or np.maximum.reduce(l, axis=None) < np.inf)
+        and (h.size == 0 or np.minimum.reduce(h, axis=None) > -np.inf)
+    ):
         return
     if np.isnan(l).any():
         raise ValueError("l contains NaN")
@@ -394,6 +409,50 @@ def _take(keep: np.ndarray, *arrays):
 
 def _sumsq(X: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", X, X)
+
+
+def _product(M: np.ndarray) -> tuple:
+    """Row-wise product ``X -> X @ M`` (``M`` (in, out) or stacked (b, in, out)) prepared for
+    :func:`_prod`: a gemm when shared; when stacked the einsum layout whose innermost loop runs
+    over the longer of the two axes (C-contiguous), which is several times faster for the thin
+    ``nu x mc`` factors than matmul or the other layout."""
+    if M.ndim == 2:
+        return np.ascontiguousarray(M), 0
+    if M.shape[-2] >= M.shape[-1]:  # contract along the contiguous last axis
+        return np.ascontiguousarray(np.swapaxes(M, -1, -2)), 1
+    return np.ascontiguousarray(M), 2
+
+
+def _prod(X: np.ndarray, P: tuple) -> np.ndarray:
+    """Row-wise ``X[k] @ M`` (or ``X[k] @ M[k]``) for ``P = _product(M)``; ``X`` may have one
+    row (broadcast)."""
+    M, mode = P
+    if mode == 0:
+        return X @ M
+    if M.shape[0] < _EINSUM_MIN:  # few problems: matmul has less call overhead
+        if mode == 1:
+            return np.matmul(M, X[:, :, None])[:, :, 0]
+        return np.matmul(X[:, None, :], M)[:, 0, :]
+    if mode == 1:
+        return np.einsum("nji,ni->nj", M, X)
+    return np.einsum("ni,nij->nj", X, M)
+
+
+def _take_product(P: tuple, idx: np.ndarray) -> tuple:
+    return P if P[1] == 0 else (P[0][idx], P[1])
+
+
+def _absmax_rows(E: np.ndarray) -> np.ndarray:
+    """``np.abs(E).max(axis=1)`` (0 for no columns); for many rows one column at a time,
+    which is several times faster than numpy's reduction along a short axis (same values)."""
+    n, m = E.shape
+    if n < 256 or m < 2:
+        return np.abs(E).max(axis=1, initial=0.0)
+    A = np.abs(E)
+    out = A[:, 0].copy()
+    for j in range(1, m):
+        np.maximum(out, A[:, j], out=out)
+    return out
 
 
 def _pinv_sym(M: np.ndarray, rcond: float) -> tuple[np.ndarray, np.ndarray | None]:
@@ -476,6 +535,14 @@ class PreparedQP:
         self._mGT = -np.swapaxes(G, -1, -2)  # q = c @ _mGT
         self._Binv = Binv
         self._cache: dict[bytes, tuple] = {}
+        # factored products of the fast exit (rank-nu form of Q = Ws Ws'): with
+        # z = Ws' y - L^-1 c (nu per problem), Q y + q = Ws z and u = L^-T z
+        self._stacked = Q.ndim == 3
+        self._P_yz = _product(Ws)  # y -> Ws' y
+        self._P_cz = _product(np.swapaxes(Linv, -1, -2))  # c -> L^-1 c
+        self._P_zf = _product(np.swapaxes(Ws, -1, -2))  # z -> Ws z
+        self._P_zu = _product(Linv)  # z -> L^-T z
+        self._tol2 = config.tol * config.tol
 
     # ----------------------------------------------------------------------------------------
     def _pattern(self, act_row: np.ndarray, key: bytes | None = None) -> tuple:
@@ -497,7 +564,7 @@ class PreparedQP:
         return entry
 
     # ----------------------------------------------------------------------------------------
-    def solve(self, c, l, h, y0=None) -> GPNNResult:
+    def solve(self, c, l, h, y0=None, *, check: bool = True) -> GPNNResult:
         """Solve ``min 1/2 u'Bu + c'u  s.t.  l <= A u <= h`` for the prepared ``B``, ``A``.
 
         Parameters
@@ -508,12 +575,35 @@ class PreparedQP:
             Lower and upper bounds on ``A u`` (``l`` may be ``-inf``, ``h`` may be ``+inf``).
         y0 : array_like, shape (mc,) or (b, mc), optional
             Dual warm start (``y`` of a previous result); zeros if omitted.
+        check : bool, keyword-only
+            Validate the inputs (default). ``check=False`` is the trusted path of a caller that
+            builds its inputs itself (e.g. the MPC): it skips the shape, finiteness and bound
+            checks, and returns exactly what the checked path returns for valid inputs; invalid
+            inputs then give undefined results instead of a ``ValueError``.
 
         Returns
         -------
         GPNNResult
             Batched if any input (here or in :meth:`GPNNSolver.prepare`) has a batch axis.
         """
+        if check:
+            c, l, h, y0, batch = self._checked(c, l, h, y0)
+        else:
+            c = np.asarray(c, dtype=float)
+            l = np.asarray(l, dtype=float)
+            h = np.asarray(h, dtype=float)
+            batch = self.batch
+            for x in (c, l, h):
+                if x.ndim == 2:
+                    batch = x.shape[0]
+            if y0 is not None:
+                y0 = np.asarray(y0, dtype=float)
+                if y0.ndim == 2:
+                    batch = y0.shape[0]
+        return self._solve(c, l, h, y0, batch)
+
+    def _checked(self, c, l, h, y0):
+        """Validated float inputs and the batch size (None: unbatched)."""
         nu, mc = self.nu, self.mc
         c = _as_float("c", c, (1, 2))
         l = _as_float("l", l, (1, 2))
@@ -535,19 +625,22 @@ class PreparedQP:
             _check_finite("y0", y0)
         _check_finite("c", c)
         _check_bounds(l, h)
-        n = 1 if batch is None else batch
+        return c, l, h, y0, batch
 
+    def _solve(self, c, l, h, y0, batch) -> GPNNResult:
+        """The solve on (trusted) float inputs; ``batch`` None for an unbatched call.
+
+        The exact residual at the start point is computed for all problems with the factored
+        products (``Q y + q = Ws z``, ``z = Ws' y - L^-1 c``); the problems that already meet
+        the tolerance are done (0 iterations: in closed-loop MPC nearly all of them) and only
+        the others are integrated, as a sub-batch. Their primal is ``u = L^-T z``.
+        """
+        mc = self.mc
+        n = 1 if batch is None else batch
         c2 = c if c.ndim == 2 else c[None]
-        q = _rowmat(c2, self._mGT)
-        if q.shape[0] != n:
-            q = np.repeat(q, n, axis=0)
         d = self._d
         ls = l * d
         hs = h * d
-        if ls.ndim == 1 or ls.shape[0] != n:
-            ls = np.broadcast_to(ls, (n, mc))
-        if hs.ndim == 1 or hs.shape[0] != n:
-            hs = np.broadcast_to(hs, (n, mc))
         if y0 is None:
             Y = np.zeros((n, mc))
         else:
@@ -555,15 +648,62 @@ class PreparedQP:
             if Y.ndim == 1 or Y.shape[0] != n:
                 Y = np.repeat(np.reshape(Y, (-1, mc)), n, axis=0)
 
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            Y, res, iters, code = _integrate(self, q, ls, hs, Y, y0 is not None)
+        # (0) exact residual at the start point, for everybody
+        zc = _prod(c2, self._P_cz)  # L^-1 c, (n or 1, nu)
+        z = _prod(Y, self._P_yz)  # Ws' y
+        z -= zc
+        F = _prod(z, self._P_zf)  # Q y + q
+        E = F - Y
+        np.maximum(E, ls, out=E)
+        np.minimum(E, hs, out=E)
+        np.subtract(F, E, out=E)
+        res = _absmax_rows(E)
+        iters = np.zeros(n, dtype=np.int64)
+        code = np.zeros(n, dtype=np.int64)
+        if self._zero_row is None:
+            todo = _sumsq(E) > self._tol2
+            sub = np.flatnonzero(todo) if np.logical_or.reduce(todo) else None
+        else:
+            sub = np.arange(n)  # the zero-row test needs the whole integration
+        if sub is not None:
+            self._integrate_sub(sub, n, c2, ls, hs, Y, z, zc, y0 is not None, res, iters, code)
 
-        u = _rowmat(Y, self._G) - _rowmat(c2, self._Binv)
+        u = _prod(z, self._P_zu)  # L^-T z
         y = Y * d
-        status = _STATUS_NAMES[code]
+        status = np.full(n, SOLVED, _STATUS_NAMES.dtype) if sub is None else _STATUS_NAMES[code]
         if batch is None:
             return GPNNResult(u[0], y[0], float(res[0]), int(iters[0]), str(status[0]))
         return GPNNResult(u, y, res, iters, status)
+
+    def _integrate_sub(self, sub, n, c2, ls, hs, Y, z, zc, warm, res, iters, code) -> None:
+        """Integrate the problems ``sub`` (indices into the batch of ``n``); writes their
+        ``Y``, ``z``, ``res``, ``iters`` and ``code`` in place."""
+        mc = self.mc
+        mats = (self._Q, self._QQ2, self._W, self._Z)
+        mGT = self._mGT
+        whole = sub.size == n
+        if not whole:
+            if self._stacked:
+                mats = tuple(None if M is None else M[sub] for M in mats)
+                mGT = mGT[sub]
+            if c2.shape[0] != 1:
+                c2 = c2[sub]
+        q = _rowmat(c2, mGT)
+        if q.shape[0] != sub.size:
+            q = np.repeat(q, sub.size, axis=0)
+        ls = ls[sub] if ls.ndim == 2 else np.broadcast_to(ls, (sub.size, mc))
+        hs = hs[sub] if hs.ndim == 2 else np.broadcast_to(hs, (sub.size, mc))
+        Ys = Y if whole else Y[sub]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            Ys, res_s, it_s, code_s = _integrate(self, mats, q, ls, hs, Ys, warm)
+            P_yz = self._P_yz if whole else _take_product(self._P_yz, sub)
+            zs = _prod(Ys, P_yz)
+            zs -= zc if zc.shape[0] == 1 else zc[sub]
+        Y[sub] = Ys
+        z[sub] = zs
+        res[sub] = res_s
+        iters[sub] = it_s
+        code[sub] = code_s
 
 
 # --------------------------------------------------------------------------------------------
@@ -717,7 +857,7 @@ def _slide(sol, Ra, res, loA):
 # --------------------------------------------------------------------------------------------
 
 
-def _integrate(prep: PreparedQP, q, ls, hs, Y, warm: bool):
+def _integrate(prep: PreparedQP, mats, q, ls, hs, Y, warm: bool):
     """Integrate the scaled dual network for ``n`` problems. Returns ``(Y, res, iters, code)``.
 
     ``q, ls, hs, Y`` are (n, mc) scaled data and start point; ``res`` is the infinity-norm
@@ -739,12 +879,8 @@ def _integrate(prep: PreparedQP, q, ls, hs, Y, warm: bool):
     gain2 = cfg.implicit_max_gain**2
     precond = cfg.direction == "preconditioned"
 
-    Q, QQ2, Wm, Zm = prep._Q, prep._QQ2, prep._W, prep._Z
+    Q, QQ2, Wm, Zm = mats  # shared (2-D) or stacked with the batch of ``Y`` (3-D)
     shared = Q.ndim == 2
-    if not shared:
-        Q, Wm, Zm = (np.broadcast_to(M, (n,) + M.shape[1:]) for M in (Q, Wm, Zm))
-        if QQ2 is not None:
-            QQ2 = np.broadcast_to(QQ2, (n,) + QQ2.shape[1:])
 
     # (0) fast path: the start point, then one jump for everybody
     F = _rowmat(Y, Q)

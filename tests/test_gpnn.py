@@ -423,3 +423,58 @@ def test_kkt_residual_flags_wrong_points():
     assert kkt_residual(B, c, A, l, h, np.array([2.0, 0.0]), res.y).primal == pytest.approx(1.0)
     # a multiplier with the wrong sign on an inactive bound breaks complementarity
     assert kkt_residual(B, c, A, l, h, np.zeros(2), np.array([1.0, 0.0])).complementarity > 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# trusted (unchecked) path and the fast exit
+# --------------------------------------------------------------------------------------------
+
+
+def _assert_identical(a: GPNNResult, b: GPNNResult):
+    for name in ("u", "y", "residual", "iterations", "status"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        assert x.shape == y.shape and x.dtype == y.dtype, name
+        assert np.array_equal(x, y), name  # bitwise (no NaN in solved results)
+
+
+@pytest.mark.parametrize("stacked", [False, True])
+def test_unchecked_path_equals_checked_path_bitwise(stacked):
+    rng = np.random.default_rng(11)
+    s = mpc_structure(rng, 3, 8)
+    X = rng.standard_normal((300, 4)) * 0.15  # > 256 rows: the many-row code paths too
+    X[:4] *= 10  # a few infeasible ones
+    C, L, H = mpc_data(s, X)
+    B = np.broadcast_to(s["B"], (len(X),) + s["B"].shape).copy() if stacked else s["B"]
+    prepared = GPNNSolver().prepare(B, s["A"])
+    cold = prepared.solve(C, L, H)
+    _assert_identical(cold, prepared.solve(C, L, H, check=False))
+    # warm start: most problems converge at once (fast exit), a perturbed few are integrated
+    Y0 = cold.y.copy()
+    Y0[::7] += 0.05 * rng.standard_normal(Y0[::7].shape)
+    warm = prepared.solve(C, L, H, y0=Y0)
+    _assert_identical(warm, prepared.solve(C, L, H, y0=Y0, check=False))
+    kept = cold.solved.copy()
+    kept[::7] = False
+    assert kept.sum() >= 100 and (warm.iterations[kept] == 0).all()
+    assert (warm.iterations[::7] > 0).any()
+    # unbatched
+    one = prepared if not stacked else GPNNSolver().prepare(s["B"], s["A"])
+    _assert_identical(one.solve(C[5], L[5], H[5]), one.solve(C[5], L[5], H[5], check=False))
+
+
+def test_fast_exit_rows_match_single_solves():
+    """Problems that converge at the warm start and the integrated rest, in one batch, give
+    the answers of one-at-a-time solves."""
+    rng = np.random.default_rng(12)
+    probs = [random_qp(rng, 4, 10) for _ in range(30)]
+    B, c, A, l, h = (np.stack(x) for x in zip(*probs, strict=True))
+    prepared = GPNNSolver().prepare(B, A)
+    ref = prepared.solve(c, l, h)
+    Y0 = ref.y.copy()
+    Y0[::3] = 0.0  # these need iterations again
+    batch = prepared.solve(c, l, h, y0=Y0)
+    singles = [GPNNSolver().prepare(B[k], A[k]).solve(c[k], l[k], h[k], y0=Y0[k])
+               for k in range(len(probs))]
+    _assert_same(batch, singles)
+    assert (batch.iterations[1::3] == 0).all()
+    assert np.all(kkt_residual(B, c, A, l, h, batch.u, batch.y).max < KKT_TOL)
