@@ -1,0 +1,470 @@
+"""Running leaderboard episodes: the per-episode record, local-process / Ray execution, cache.
+
+One episode is (policy, task, episode seed) -> a record (a flat JSON-able dict): the env's
+episode summary (``info[agent]["episode"]``: delivered, RMS EE / base / velocity /
+synchronisation / formation errors, peak |u|, saturation fraction, collision steps, peak
+internal force, steps, failure), the controller's compute time per step (time spent in
+``policy.act``: mean and 95th percentile, seconds), the episode's wall time, and the keys that
+identify it (suite version, policy and its fingerprint, task and its fingerprint, seed).
+
+Episodes run in local processes (``workers`` > 1, :class:`~concurrent.futures.
+ProcessPoolExecutor` with the ``spawn`` start method), in this process (``workers=1``), or as
+Ray tasks (``ray_address``). Every finished episode is written at once to the cache, one JSON
+file per (policy, task, seed), atomically (temp file + :func:`os.replace`); a rerun, or a run
+after an interruption, loads finished episodes and computes only the missing ones. A cache
+entry is used only if its key matches: suite version, policy fingerprint, task fingerprint
+(which covers episode-length caps and backend) and a hash of the ``nmm_envs`` source.
+
+Episodes are deterministic given the seed: the env seeds its initial-state noise from it and
+the policy is reset with it, so reruns give the same numbers (timing fields aside:
+:data:`TIMING_FIELDS`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import multiprocessing
+import os
+import socket
+import sys
+import tempfile
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .registry import PolicyError, PolicySpec, PolicyUnavailable
+from .suite import Suite, Task
+
+__all__ = [
+    "DEFAULT_CACHE",
+    "EPISODE_METRICS",
+    "TIMING_FIELDS",
+    "Cache",
+    "EpisodeError",
+    "Job",
+    "atomic_write",
+    "RayUnavailable",
+    "default_workers",
+    "env_fingerprint",
+    "evaluate",
+    "run_episode",
+]
+
+DEFAULT_CACHE = Path("outputs/leaderboard/cache")
+EPISODE_METRICS = (
+    "delivered",
+    "rms_ee_err",
+    "rms_base_err",
+    "rms_ee_vel_err",
+    "rms_base_vel_err",
+    "rms_sync_err",
+    "rms_formation_err",
+    "peak_abs_u",
+    "saturation_fraction",
+    "collision_steps",
+    "peak_internal_force",
+    "steps",
+)
+"""Numeric fields copied from the env's episode summary (plus ``failure``, a string or None)."""
+TIMING_FIELDS = ("act_time_mean_s", "act_time_p95_s", "wall_time_s")
+"""Fields that measure time and so differ between reruns."""
+
+
+class RayUnavailable(ImportError):
+    """Ray is not installed, or its cluster cannot be reached."""
+
+
+class EpisodeError(RuntimeError):
+    """An episode raised; names the (policy, task, seed) it came from."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode to evaluate."""
+
+    policy: PolicySpec
+    task: Task
+    episode: int
+    seed: int
+
+
+def default_workers() -> int:
+    """``min(2, cpu count)``."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def env_fingerprint() -> str:
+    """Hash of the ``nmm_envs`` package source (part of every cache key)."""
+    import nmm_envs
+
+    root = Path(nmm_envs.__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Point file descriptor 1 at /dev/null for the duration (where it is a real fd)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    sys.stdout.flush()
+    saved, devnull = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+def run_episode(spec: PolicySpec, task: Task, seed: int) -> dict:
+    """Run one episode and return its measurements (summary metrics and timing).
+
+    Parameters
+    ----------
+    spec : PolicySpec
+        The policy.
+    task : Task
+        The task (scenario, backend, episode length, initial-state noise).
+    seed : int
+        Seeds the env (``reset(seed=seed)``) and the policy (``reset(seed=seed)``).
+
+    Returns
+    -------
+    dict
+        :data:`EPISODE_METRICS`, ``failure`` and :data:`TIMING_FIELDS`.
+    """
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="initial state adjusted")
+        env = task.make_env()
+        try:
+            policy = spec.build(env)
+            policy.reset(seed=seed)
+            with _quiet_stdout():  # PyBullet's C code prints "argv[0]=" on every connect
+                obs, _ = env.reset(seed=seed)
+            times, infos = [], {}
+            while env.agents:
+                t0 = time.perf_counter()
+                actions = policy.act(obs)
+                times.append(time.perf_counter() - t0)
+                obs, _, _, _, infos = env.step(actions)
+        finally:
+            env.close()
+    summary = next(iter(infos.values()))["episode"]
+    out = {k: summary[k] for k in EPISODE_METRICS}
+    out["delivered"] = bool(out["delivered"])
+    out["collision_steps"] = int(out["collision_steps"])
+    out["steps"] = int(out["steps"])
+    out["failure"] = summary["failure"]
+    t = np.asarray(times)
+    out["act_time_mean_s"] = float(t.mean()) if t.size else 0.0
+    out["act_time_p95_s"] = float(np.percentile(t, 95)) if t.size else 0.0
+    out["wall_time_s"] = time.perf_counter() - start
+    return out
+
+
+def _key(job: Job, suite: Suite, env_fp: str) -> dict:
+    return {
+        "suite_version": suite.version,
+        "policy": job.policy.name,
+        "policy_fingerprint": job.policy.fingerprint,
+        "task": job.task.task_id,
+        "task_fingerprint": job.task.fingerprint(),
+        "env_fingerprint": env_fp,
+        "seed": job.seed,
+    }
+
+
+def _record(job: Job, suite: Suite, key: dict, result: dict, compatible: bool = True) -> dict:
+    rec = {
+        **key,
+        "suite": suite.name,
+        "episode": job.episode,
+        "backend": job.task.backend,
+        "compatible": compatible,
+    }
+    rec.update(result)
+    return rec
+
+
+def _incompatible_result() -> dict:
+    out = {k: None for k in EPISODE_METRICS + TIMING_FIELDS}
+    out.update(delivered=False, steps=0, failure="incompatible")
+    return out
+
+
+class Cache:
+    """One JSON file per (policy, task, seed) under ``root/<suite version>/<policy slug>/``."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    def path(self, job: Job, suite: Suite) -> Path:
+        fname = f"{job.task.task_id}-{job.task.fingerprint()[:8]}__seed{job.seed}.json"
+        return self.root / suite.version / job.policy.slug / fname
+
+    def load(self, job: Job, suite: Suite, key: dict) -> dict | None:
+        """The cached record of ``job`` if present, readable and keyed by ``key``; else None."""
+        p = self.path(job, suite)
+        try:
+            rec = json.loads(p.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"ignoring unreadable cache file {p}: {exc}", stacklevel=2)
+            return None
+        if not isinstance(rec, dict) or {k: rec.get(k) for k in key} != key:
+            return None  # stale: other code, model, suite or task definition
+        return rec
+
+    def store(self, job: Job, suite: Suite, record: dict) -> Path:
+        """Write ``record`` atomically (:func:`atomic_write`)."""
+        p = self.path(job, suite)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(p, lambda f: json.dump(record, f, indent=1, sort_keys=True, allow_nan=False))
+        return p
+
+
+def atomic_write(path, write) -> None:
+    """Create or replace ``path`` atomically: ``write(file)`` fills a temp file in the same
+    folder, which is fsynced and renamed over ``path`` (:func:`os.replace`); if ``write``
+    raises, the temp file is removed and ``path`` is untouched. Permissions follow the umask.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "w") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _compatibility(specs, suite: Suite) -> dict:
+    """{(policy name, task id): error message or None}; builds each policy once per task."""
+    out = {}
+    envs = {}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="initial state adjusted")
+        for task in suite.tasks:
+            envs[task.task_id] = task.make_env()
+        for spec in specs:
+            for task in suite.tasks:
+                try:
+                    spec.build(envs[task.task_id])
+                    out[spec.name, task.task_id] = None
+                except PolicyError as exc:
+                    if spec.kind != "sb3" or isinstance(exc, PolicyUnavailable):
+                        raise
+                    out[spec.name, task.task_id] = str(exc)
+                except Exception as exc:  # noqa: BLE001 - a reference policy that cannot start
+                    raise PolicyError(
+                        f"policy {spec.name!r} cannot be built for task {task.task_id!r}: "
+                        f"{type(exc).__name__}: {exc}"
+                    ) from exc
+            if all(out[spec.name, t] for t in suite.task_ids):
+                raise PolicyError(
+                    f"{spec.name} is incompatible with every task of suite {suite.name!r}; "
+                    f"first: {out[spec.name, suite.task_ids[0]]}"
+                )
+    for env in envs.values():
+        env.close()
+    return out
+
+
+def _check_reachable(address, timeout: float = 5.0) -> None:
+    """Fail fast on an explicit ``host:port`` / ``ray://host:port`` that does not answer (Ray
+    itself retries for minutes)."""
+    if address in (None, "local", "auto"):
+        return
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return  # let Ray interpret it
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise RayUnavailable(f"cannot reach Ray at {address!r}: {exc}") from None
+
+
+def _ray_run(jobs, runner, address, on_done) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailable(
+            "--ray needs Ray: pip install 'ray[default]' (or the project's 'ray' extra)"
+        ) from None
+    if not ray.is_initialized():
+        _check_reachable(address)
+        try:
+            ray.init(
+                address=None if address in (None, "local") else address,
+                log_to_driver=False,
+                include_dashboard=False,
+            )
+        except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, ValueError, ...
+            raise RayUnavailable(f"cannot connect to Ray at {address!r}: {exc}") from exc
+    remote = ray.remote(num_cpus=1)(runner)
+    refs = {remote.remote(j.policy, j.task, j.seed): j for j in jobs}
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        for r in done:
+            job = refs[r]
+            try:
+                result = ray.get(r)
+            except Exception as exc:  # noqa: BLE001 - re-raised with the episode's identity
+                for p in pending:
+                    ray.cancel(p)
+                raise EpisodeError(_where(job, exc)) from exc
+            on_done(job, result)
+
+
+def _where(job: Job, exc: BaseException) -> str:
+    return (
+        f"episode (policy {job.policy.name!r}, task {job.task.task_id!r}, seed {job.seed}) "
+        f"failed: {type(exc).__name__}: {exc}"
+    )
+
+
+def evaluate(
+    specs,
+    suite: Suite,
+    *,
+    workers: int | None = None,
+    cache_dir=DEFAULT_CACHE,
+    ray_address: str | None = None,
+    progress: bool = True,
+    runner=run_episode,
+) -> list[dict]:
+    """Evaluate every policy on every episode of ``suite``; the records in a fixed order.
+
+    Parameters
+    ----------
+    specs : sequence of PolicySpec
+        Resolved policies (:func:`baselines.registry.resolve`).
+    suite : Suite
+        The tasks and their episode seeds.
+    workers : int, optional
+        Local processes (default :func:`default_workers`); 1 runs in this process.
+    cache_dir : path or None
+        Cache folder; None disables the cache.
+    ray_address : str, optional
+        Run episodes as Ray tasks on this cluster (``"auto"``, ``"ray://host:10001"``, or
+        ``"local"`` to start a local instance; an already initialised Ray is used as is).
+    progress : bool
+        Show a tqdm bar.
+    runner : callable
+        ``runner(spec, task, seed) -> dict`` (default :func:`run_episode`); must be picklable
+        for worker processes and Ray.
+
+    Returns
+    -------
+    list of dict
+        One record per (policy, task, seed), in policy, task, seed order. A learned model whose
+        spaces do not fit a task gets records with ``compatible=False``, ``failure=
+        "incompatible"``, ``delivered=False`` and None metrics for that task.
+
+    Raises
+    ------
+    PolicyError
+        A reference policy cannot be built, or a model fits no task of the suite.
+    EpisodeError
+        An episode raised (finished episodes stay cached).
+    """
+    from tqdm.auto import tqdm
+
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    specs = list(specs)
+    compat = _compatibility(specs, suite)
+    cache = Cache(cache_dir) if cache_dir is not None else None
+    env_fp = env_fingerprint()
+    jobs = [
+        Job(s, t, e, seed)
+        for s in specs
+        for t in suite.tasks
+        for e, seed in enumerate(t.episode_seeds)
+    ]
+    records: dict[int, dict] = {}
+    todo = []
+    for i, job in enumerate(jobs):
+        key = _key(job, suite, env_fp)
+        reason = compat[job.policy.name, job.task.task_id]
+        if reason is not None:
+            records[i] = _record(job, suite, key, _incompatible_result(), compatible=False)
+            records[i]["incompatible_reason"] = reason
+            continue
+        hit = cache.load(job, suite, key) if cache is not None else None
+        if hit is not None:
+            records[i] = hit
+        else:
+            todo.append(i)
+    index = {id(jobs[i]): i for i in todo}
+    bar = tqdm(
+        total=len(jobs),
+        initial=len(jobs) - len(todo),
+        disable=not progress,
+        desc=f"{suite.name} episodes",
+        unit="ep",
+    )
+
+    def done(job: Job, result: dict) -> None:
+        i = index[id(job)]
+        rec = _record(job, suite, _key(job, suite, env_fp), result)
+        if cache is not None:
+            cache.store(job, suite, rec)
+        records[i] = rec
+        bar.update(1)
+
+    pending = [jobs[i] for i in todo]
+    try:
+        if ray_address is not None and pending:
+            _ray_run(pending, runner, ray_address, done)
+        elif workers == 1 or len(pending) <= 1:
+            for job in pending:
+                try:
+                    result = runner(job.policy, job.task, job.seed)
+                except Exception as exc:
+                    raise EpisodeError(_where(job, exc)) from exc
+                done(job, result)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(min(workers, len(pending)), mp_context=ctx) as pool:
+                futures = {pool.submit(runner, j.policy, j.task, j.seed): j for j in pending}
+                try:
+                    for fut in as_completed(futures):
+                        job = futures[fut]
+                        try:
+                            result = fut.result()
+                        except Exception as exc:
+                            raise EpisodeError(_where(job, exc)) from exc
+                        done(job, result)
+                except BaseException:
+                    for f in futures:
+                        f.cancel()
+                    raise
+    finally:
+        bar.close()
+    return [records[i] for i in range(len(jobs))]
