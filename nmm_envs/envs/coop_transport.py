@@ -17,6 +17,14 @@ from .observation import ObservationLayout
 __all__ = ["CoopTransportEnv", "SCENARIOS", "resolve_scenario"]
 
 SCENARIOS = {"example_a": example_a, "example_b": example_b}
+_PER_AGENT_METRICS = (
+    "ee_error",
+    "base_error",
+    "ee_velocity_error",
+    "base_velocity_error",
+    "internal_force",
+    "collision",
+)
 BACKENDS = ("pybullet", "ideal")
 ACTION_FORMATS = ("dict", "flat")
 
@@ -341,24 +349,27 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         terms = {a: outcome.terminated for a in self.agents}
         truncs = {a: truncated for a in self.agents}
         m = outcome.metrics
+        shared = {
+            "sync_error": m["sync_error"],
+            "formation_error": m["formation_error"],
+            "formation_scale": m["formation_scale"],
+            "object_to_end": m["object_to_end"],
+            "delivered": outcome.delivered,
+            "failure": outcome.failure,
+        }
+        per_agent = {key: m[key].tolist() for key in _PER_AGENT_METRICS}
+        term_rows = {t: outcome.reward_terms[t].tolist() for t in REWARD_TERMS}
+        clipped_list = clipped.tolist()
         infos = {}
         for i, a in enumerate(self.agents):
-            infos[a] = {
-                "reward_terms": {t: float(outcome.reward_terms[t][i]) for t in REWARD_TERMS},
-                "clipped": int(clipped[i]),
-                "ee_error": float(m["ee_error"][i]),
-                "base_error": float(m["base_error"][i]),
-                "ee_velocity_error": float(m["ee_velocity_error"][i]),
-                "base_velocity_error": float(m["base_velocity_error"][i]),
-                "internal_force": float(m["internal_force"][i]),
-                "collision": bool(m["collision"][i]),
-                "sync_error": m["sync_error"],
-                "formation_error": m["formation_error"],
-                "formation_scale": m["formation_scale"],
-                "object_to_end": m["object_to_end"],
-                "delivered": outcome.delivered,
-                "failure": outcome.failure,
+            info = {
+                "reward_terms": {t: term_rows[t][i] for t in REWARD_TERMS},
+                "clipped": int(clipped_list[i]),
             }
+            for key in _PER_AGENT_METRICS:
+                info[key] = per_agent[key][i]
+            info.update(shared)
+            infos[a] = info
         if outcome.terminated or truncated:
             summary = self.task.episode_summary(outcome.delivered, outcome.failure)
             for a in self.agents:

@@ -31,6 +31,7 @@ Rewards (per agent i, all terms <= 0 except the delivery bonus; weights in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -323,58 +324,60 @@ class TransportTask:
         else:
             sync_edges = form = np.zeros(1)
         held = transform_points(s.object_pose, sc.ee_offsets).mean(axis=0)
-        object_to_end = float(np.linalg.norm(s.object_pose[:2] - self._end))
+        obj_gap = s.object_pose[:2] - self._end
+        object_to_end = math.hypot(obj_gap[0], obj_gap[1])
         delivered = bool(
             s.grasp_intact
             and object_to_end <= sc.delivery_tolerance
-            and np.all(refs.sigma_ee >= sc.sigma_end)
+            and bool((refs.sigma_ee >= sc.sigma_end).all())
         )
         failure = None
         if not s.grasp_intact:
             failure = "grasp_broken"
         elif self.terminate_on_collision and collided.any():
             failure = "collision"
-        terms = {
-            "tracking": -w.tracking * (e_m**2 + e_b**2),
-            "velocity": -w.velocity * (ev_m**2 + ev_b**2),
-            "synchronisation": -w.synchronisation * sync_i,
-            "effort": -w.effort * np.sum(actions**2, axis=1),
-            "collision": -w.collision * collided.astype(float),
-            "internal_force": -w.internal_force * (force / self.grasp_force_limit) ** 2,
-            "terminal": np.full(
-                sc.n_robots, w.delivery * delivered - w.failure * (failure is not None)
-            ),
-        }
-        rewards = sum(terms.values())
-        u = np.abs(actions) * sc.u_max
+        rows = np.empty((len(REWARD_TERMS), sc.n_robots))  # one row per term, REWARD_TERMS order
+        rows[0] = sq[0] + sq[1]
+        rows[0] *= -w.tracking
+        rows[1] = sq[2] + sq[3]
+        rows[1] *= -w.velocity
+        rows[2] = sync_i * -w.synchronisation
+        rows[3] = np.einsum("ni,ni->n", actions, actions) * -w.effort
+        rows[4] = collided * -w.collision
+        rows[5] = (force / self.grasp_force_limit) ** 2 * -w.internal_force
+        rows[6] = w.delivery * delivered - w.failure * (failure is not None)
+        terms = dict(zip(REWARD_TERMS, rows, strict=True))
+        rewards = rows.sum(axis=0)
         sat = clipped / actions.shape[1]
+        centroid_gap = held - s.ee_pos.mean(axis=0)
         metrics = {
             "ee_error": e_m,
             "base_error": e_b,
             "ee_velocity_error": ev_m,
             "base_velocity_error": ev_b,
-            "sync_error": float(np.max(sync_edges)),
-            "formation_error": float(np.mean(form)),
+            "sync_error": float(sync_edges.max()),
+            "formation_error": float(form.sum() / form.size),
             "saturation": sat,
             "collision": collided,
             "internal_force": force,
             "object_to_end": object_to_end,
-            "object_centroid_gap": float(np.linalg.norm(held - s.ee_pos.mean(axis=0))),
+            "object_centroid_gap": math.hypot(centroid_gap[0], centroid_gap[1]),
             "formation_scale": float(refs.scale[0, 0]),
             "delivered": delivered,
         }
-        mean_sq = sq.mean(axis=1)
-        self._sums["ee_err"] += float(mean_sq[0])
-        self._sums["base_err"] += float(mean_sq[1])
-        self._sums["ee_vel_err"] += float(mean_sq[2])
-        self._sums["base_vel_err"] += float(mean_sq[3])
-        self._sums["sync_err"] += float(np.mean(sync_edges**2))
-        self._sums["formation_err"] += float(np.mean(form**2))
+        mean_sq = sq.sum(axis=1) / sq.shape[1]
+        sums = self._sums
+        sums["ee_err"] += float(mean_sq[0])
+        sums["base_err"] += float(mean_sq[1])
+        sums["ee_vel_err"] += float(mean_sq[2])
+        sums["base_vel_err"] += float(mean_sq[3])
+        sums["sync_err"] += float(sync_edges @ sync_edges) / sync_edges.size
+        sums["formation_err"] += float(form @ form) / form.size
         self._count += 1
-        self._saturation += float(np.mean(sat))
+        self._saturation += float(sat.sum()) / sat.size
         self._collision_steps += int(collided.any())
         self._peak_force = max(self._peak_force, float(force.max()))
-        self._peak_u = max(self._peak_u, float(u.max()))
+        self._peak_u = max(self._peak_u, float(np.abs(actions).max()) * sc.u_max)
         return StepOutcome(
             rewards, terms, metrics, delivered or failure is not None, delivered, failure
         )
