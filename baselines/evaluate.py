@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .registry import PolicyError, PolicySpec, PolicyUnavailable
+from .stats import METRICS
 from .suite import Suite, Task
 
 __all__ = [
@@ -57,20 +58,7 @@ __all__ = [
 ]
 
 DEFAULT_CACHE = Path("outputs/leaderboard/cache")
-EPISODE_METRICS = (
-    "delivered",
-    "rms_ee_err",
-    "rms_base_err",
-    "rms_ee_vel_err",
-    "rms_base_vel_err",
-    "rms_sync_err",
-    "rms_formation_err",
-    "peak_abs_u",
-    "saturation_fraction",
-    "collision_steps",
-    "peak_internal_force",
-    "steps",
-)
+EPISODE_METRICS = ("delivered",) + tuple(m for m in METRICS if not m.startswith("act_time"))
 """Numeric fields copied from the env's episode summary (plus ``failure``, a string or None)."""
 TIMING_FIELDS = ("act_time_mean_s", "act_time_p95_s", "wall_time_s")
 """Fields that measure time and so differ between reruns."""

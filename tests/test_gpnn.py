@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from policies.gpnn import GPNNConfig, GPNNResult, GPNNSolver, kkt_residual
+from policies.qp_samples import mpc_data, mpc_structure
 
 daqp = pytest.importorskip("daqp")
 quadprog = pytest.importorskip("quadprog")
@@ -28,40 +29,6 @@ def random_qp(rng, nu, mc, active_bias=1.0):
     mid = rng.standard_normal(mc) * 0.2
     half = rng.uniform(0.3, 2.0, mc)
     return B, c, A, mid - half, mid + half
-
-
-def mpc_structure(rng, N, M, T=0.1):
-    """MPC-shaped QP of a 2-D double integrator: input box + error-state bounds on M steps."""
-    hd = np.block([[np.eye(2), T * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
-    pd = np.vstack([T * T / 2 * np.eye(2), T * np.eye(2)])
-    Phi, Gam = np.zeros((4 * M, 4)), np.zeros((4 * M, 2 * N))
-    x, G = np.eye(4), np.zeros((4, 2 * N))
-    for k in range(M):
-        j = min(k, N - 1)  # inputs after the control horizon are held
-        G = hd @ G
-        G[:, 2 * j : 2 * j + 2] += pd
-        x = hd @ x
-        Phi[4 * k : 4 * k + 4], Gam[4 * k : 4 * k + 4] = x, G
-    qw, rw = rng.uniform(5, 30), rng.uniform(0.05, 0.5)
-    Qbar = np.kron(np.eye(M), qw * np.diag([1, 1, rng.uniform(0.05, 1), rng.uniform(0.05, 1)]))
-    Qbar[-4:, -4:] *= rng.uniform(1, 5)
-    xmax = np.tile(rng.uniform(0.3, 1.5, 4), M)
-    umax = rng.uniform(0.5, 2.0)
-    return {
-        "B": 2 * (Gam.T @ Qbar @ Gam + rw * np.eye(2 * N)),
-        "A": np.vstack([np.eye(2 * N), Gam]),
-        "Kc": 2 * Gam.T @ Qbar @ Phi,
-        "Kl": np.vstack([np.zeros((2 * N, 4)), Phi]),
-        "lo": np.concatenate([-umax * np.ones(2 * N), -xmax]),
-        "hi": np.concatenate([umax * np.ones(2 * N), xmax]),
-        "hd": hd,
-        "pd": pd,
-    }
-
-
-def mpc_data(s, x0):
-    off = x0 @ s["Kl"].T
-    return x0 @ s["Kc"].T, s["lo"] - off, s["hi"] - off
 
 
 def daqp_ref(B, c, A, l, h):
