@@ -711,6 +711,21 @@ class PreparedQP:
 # --------------------------------------------------------------------------------------------
 
 
+def _jump_and_check(prep: PreparedQP, Q, Y, T, q, ls, hs, lse, hse, gain2, ee):
+    """An active-set jump from ``Y`` and its projection residual at the landing point.
+
+    Returns the landing dual ``YN``, ``FN = Q YN + q``, ``TN = FN - YN``, the residual ``EN`` and
+    its squared norm ``eN``, and ``valid``: a jump much longer than the current residual
+    (``|YN - Y|^2 > gain2 * ee``) comes from a (nearly) singular piece and is not trusted.
+    """
+    YN = _jump(prep, Q, Y, T, q, ls, hs, lse, hse)
+    FN = _rowmat(YN, Q)
+    FN += q
+    TN = FN - YN
+    EN = FN - np.minimum(np.maximum(TN, ls), hs)
+    return YN, FN, TN, EN, _sumsq(EN), _sumsq(YN - Y) <= gain2 * ee
+
+
 def _jump(prep: PreparedQP, Q, Y, T, q, ls, hs, lse, hse) -> np.ndarray:
     """Equilibria of the current affine pieces of the network (rows: problems).
 
@@ -898,13 +913,9 @@ def _integrate(prep: PreparedQP, mats, q, ls, hs, Y, warm: bool):
         if implicit:
             lse = ls - _ACT_MARGIN * (1.0 + np.abs(ls))
             hse = hs + _ACT_MARGIN * (1.0 + np.abs(hs))
-            YN = _jump(prep, Q, Y, T, q, ls, hs, lse, hse)
-            FN = _rowmat(YN, Q)
-            FN += q
-            TN = FN - YN
-            EN = FN - np.minimum(np.maximum(TN, ls), hs)
-            eN = _sumsq(EN)
-            valid = _sumsq(YN - Y) <= gain2 * ee
+            YN, FN, TN, EN, eN, valid = _jump_and_check(
+                prep, Q, Y, T, q, ls, hs, lse, hse, gain2, ee
+            )
             done = conv0 | (valid & (eN <= tol2))
             if done.all():
                 if conv0.any():
@@ -1049,15 +1060,9 @@ def _integrate(prep: PreparedQP, mats, q, ls, hs, Y, warm: bool):
                         YN, FN, TN, EN, eN, valid = pre if whole else (x[ci] for x in pre)
                         pre = None
                     else:
-                        YN = _jump(prep, Qc, Yc, Tc, qc, lsc, hsc, lsec, hsec)
-                        FN = _rowmat(YN, Qc)
-                        FN += qc
-                        TN = FN - YN
-                        EN = FN - np.minimum(np.maximum(TN, lsc), hsc)
-                        eN = _sumsq(EN)
-                        # a jump much longer than the residual comes from a (nearly) singular
-                        # piece
-                        valid = _sumsq(YN - Yc) <= gain2 * eec
+                        YN, FN, TN, EN, eN, valid = _jump_and_check(
+                            prep, Qc, Yc, Tc, qc, lsc, hsc, lsec, hsec, gain2, eec
+                        )
                     it[ci] += 1
                     ok = valid & (eN <= refc)
                     if ok.any():

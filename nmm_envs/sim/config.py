@@ -13,10 +13,18 @@ import numpy as np
 
 from .robot import RobotParams
 
-__all__ = ["BoxObstacle", "Disturbance", "ObjectParams", "TeamInit", "WorldConfig"]
+__all__ = [
+    "readonly_array",
+    "BoxObstacle",
+    "Disturbance",
+    "ObjectParams",
+    "TeamInit",
+    "WorldConfig",
+]
 
 
-def _array(value, shape, name: str) -> np.ndarray:
+def readonly_array(value, shape, name: str) -> np.ndarray:
+    """A validated read-only float array: ``shape`` (None: any), finite; errors name ``name``."""
     arr = np.array(value, dtype=float)
     if shape is not None and arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
@@ -48,8 +56,8 @@ class BoxObstacle:
     height: float = 0.8
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _array(self.center, (2,), "BoxObstacle.center"))
-        he = _array(self.half_extents, (2,), "BoxObstacle.half_extents")
+        object.__setattr__(self, "center", readonly_array(self.center, (2,), "BoxObstacle.center"))
+        he = readonly_array(self.half_extents, (2,), "BoxObstacle.half_extents")
         if np.any(he <= 0):
             raise ValueError(f"BoxObstacle.half_extents must be positive, got {he!r}")
         object.__setattr__(self, "half_extents", he)
@@ -74,7 +82,9 @@ class Disturbance:
     t_end: float = math.inf
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "amplitude", _array(self.amplitude, (2,), "Disturbance.amplitude"))
+        object.__setattr__(
+            self, "amplitude", readonly_array(self.amplitude, (2,), "Disturbance.amplitude")
+        )
         if not (math.isfinite(self.omega) and math.isfinite(self.phase)):
             raise ValueError("Disturbance.omega and phase must be finite")
         if math.isnan(self.t_start) or math.isnan(self.t_end) or self.t_end < self.t_start:
@@ -136,7 +146,9 @@ class ObjectParams:
         gp = np.array(self.grasp_points, dtype=float)
         if gp.ndim != 2 or gp.shape[1] != 2 or gp.shape[0] < 1:
             raise ValueError(f"ObjectParams.grasp_points must have shape (n, 2), got {gp.shape}")
-        object.__setattr__(self, "grasp_points", _array(gp, None, "ObjectParams.grasp_points"))
+        object.__setattr__(
+            self, "grasp_points", readonly_array(gp, None, "ObjectParams.grasp_points")
+        )
         for name in ("mass", "thickness"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -184,15 +196,21 @@ class TeamInit:
         if ee.ndim != 2 or ee.shape[1] != 2:
             raise ValueError(f"TeamInit.ee_pos must have shape (n, 2), got {ee.shape}")
         n = ee.shape[0]
-        object.__setattr__(self, "ee_pos", _array(ee, (n, 2), "TeamInit.ee_pos"))
-        object.__setattr__(self, "base_pos", _array(self.base_pos, (n, 2), "TeamInit.base_pos"))
+        object.__setattr__(self, "ee_pos", readonly_array(ee, (n, 2), "TeamInit.ee_pos"))
         object.__setattr__(
-            self, "heading", _array(np.broadcast_to(self.heading, (n,)), (n,), "TeamInit.heading")
+            self, "base_pos", readonly_array(self.base_pos, (n, 2), "TeamInit.base_pos")
+        )
+        object.__setattr__(
+            self,
+            "heading",
+            readonly_array(np.broadcast_to(self.heading, (n,)), (n,), "TeamInit.heading"),
         )
         for name in ("ee_vel", "base_vel"):
             v = getattr(self, name)
             object.__setattr__(
-                self, name, _array(np.zeros((n, 2)) if v is None else v, (n, 2), f"TeamInit.{name}")
+                self,
+                name,
+                readonly_array(np.zeros((n, 2)) if v is None else v, (n, 2), f"TeamInit.{name}"),
             )
 
     @property

@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..sim.config import BoxObstacle, Disturbance, ObjectParams, TeamInit, WorldConfig
+from ..sim.config import (
+    BoxObstacle,
+    Disturbance,
+    ObjectParams,
+    TeamInit,
+    WorldConfig,
+    readonly_array,
+)
 from ..sim.robot import RobotParams
 from .baseline import Baseline, example_a_baseline, example_b_baseline
 from .geometry import Boxes
@@ -54,13 +61,7 @@ def communication_graph(kind: str, n: int) -> np.ndarray:
 
 
 def _ro(value, shape, name) -> np.ndarray:
-    arr = np.array(value, dtype=float)
-    if arr.shape != shape:
-        raise ValueError(f"Scenario.{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Scenario.{name} contains NaN or inf")
-    arr.setflags(write=False)
-    return arr
+    return readonly_array(value, shape, f"Scenario.{name}")
 
 
 @dataclass(frozen=True)
