@@ -73,9 +73,34 @@ class Policy(abc.ABC):
     def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
         """Start a new episode (clear internal state; reseed randomness)."""
 
+    def reset_envs(self, done: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Batched episodes: clear the internal state of the envs where ``done`` (B,) is True.
+
+        Called by batched runners after those envs were reset; stateless policies ignore it.
+        """
+
     @abc.abstractmethod
     def act_array(self, obs: np.ndarray) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] from the team's observations (n, obs_size)."""
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, n, 4) from a batch of teams' observations (B, n, obs_size).
+
+        Every env of the batch runs the same scenario family and team size (one layout).
+        This default calls :meth:`act_array` once per env: right for stateless policies;
+        a policy with per-episode state (warm starts, previous plans) keeps that state per env
+        and overrides this with one batched computation. Actions are clipped to [-1, 1] when
+        :attr:`clip_actions` is set.
+        """
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 3 or obs.shape[1:] != (self.scenario.n_robots, self.layout.size):
+            raise ValueError(
+                f"act_batch takes observations (B, {self.scenario.n_robots}, "
+                f"{self.layout.size}), got {obs.shape}"
+            )
+        _check_finite(obs.reshape(-1, self.layout.size))
+        out = np.stack([self.act_array(team) for team in obs])
+        return np.clip(out, -1.0, 1.0) if self.clip_actions else out
 
     # -- the two calling conventions -----------------------------------------------------------
     def act(self, observations: dict) -> dict:

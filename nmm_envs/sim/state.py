@@ -12,7 +12,10 @@ __all__ = ["TeamState", "Contacts", "as_commands"]
 
 @dataclass(frozen=True)
 class Contacts:
-    """Contacts at the end of the last control period (non-ground contacts only).
+    """Contacts during the last control period (non-ground contacts only).
+
+    A flag is set when the contact happened at any physics substep of the period (the PyBullet
+    backend samples every substep; the ideal backend checks the state at the period's end).
 
     Attributes
     ----------
@@ -24,12 +27,16 @@ class Contacts:
         A robot's arm or EE touched an obstacle.
     object_obstacle : bool
         The carried object touched an obstacle.
+    substeps : int
+        Number of physics substeps of the period with any of these contacts (0 when none;
+        the ideal backend reports 1 for a contact at the period's end).
     """
 
     base_obstacle: np.ndarray
     base_base: np.ndarray
     arm_obstacle: np.ndarray
     object_obstacle: bool
+    substeps: int = 0
 
     @property
     def any(self) -> bool:
@@ -81,6 +88,10 @@ class TeamState:
         Fraction of the last period's physics steps in which a torque hit its limit.
     singular : ndarray (n,) of bool
         Whether the damped inverse was needed during the last period.
+    peak_grasp_force : ndarray (n,) or None
+        Largest grasp-force norm (3-D, N) of each robot over the last period's physics substeps
+        (the ideal backend: the norm at the period's end). None means: not measured, use the
+        norm of ``grasp_force``.
     """
 
     time: float
@@ -102,6 +113,7 @@ class TeamState:
     contacts: Contacts
     torque_clipped: np.ndarray
     singular: np.ndarray
+    peak_grasp_force: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
