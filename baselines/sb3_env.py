@@ -17,6 +17,11 @@ SB3's Monitor record (``info["episode"] = {"r", "l", "t"}``) per agent while mov
 own episode summary, which also lives under ``"episode"``, to ``info["episode_summary"]`` —
 SB3 would otherwise read the summary as a Monitor record.
 
+:class:`BatchAgentVecEnv` is the same slot convention over the natively batched env
+(:class:`~nmm_envs.envs.vector.BatchTransportEnv`, B envs x n agents in one numpy step): what
+``baselines.train`` uses. :class:`SharedAgentVecEnv` (over separate PettingZoo envs) stays for
+any PettingZoo env and as the per-env reference of ``benchmarks/bench_train.py``.
+
 The centralised view (``mode="central"``) is the Gymnasium env
 :class:`~nmm_envs.envs.central.CentralTransportEnv` (joint observation ``n * size``, joint
 action ``4 n``, team-mean reward) in a ``DummyVecEnv`` of ``Monitor``-wrapped copies.
@@ -36,10 +41,12 @@ from nmm_envs.envs.central import CentralTransportEnv
 from nmm_envs.envs.coop_transport import CoopTransportEnv
 
 __all__ = [
+    "BatchAgentVecEnv",
     "SharedAgentVecEnv",
     "VecTransformObservation",
     "env_kwargs",
     "make_central_vec_env",
+    "make_pettingzoo_vec_env",
     "make_shared_vec_env",
 ]
 
@@ -264,8 +271,122 @@ class SharedAgentVecEnv(VecEnv):
         return vec
 
 
-def make_shared_vec_env(n_envs: int = 1, **kwargs) -> SharedAgentVecEnv:
-    """``n_envs`` flat-action :class:`CoopTransportEnv` (kwargs: :func:`env_kwargs`) as slots."""
+class BatchAgentVecEnv(VecEnv):
+    """SB3 vector env whose slots are the B x n agents of one natively batched env.
+
+    Slot ``e * n + i`` is agent ``nmm_i`` of env ``e`` (as :class:`SharedAgentVecEnv`). Finished
+    envs are reset in the same step (SB3's convention): ``info["terminal_observation"]``,
+    ``info["TimeLimit.truncated"]`` (truncated and not terminated), SB3's Monitor record
+    ``info["episode"] = {"r", "l", "t"}`` per agent and the env's own summary under
+    ``info["episode_summary"]``. Seeds given to :meth:`seed` apply to the next :meth:`reset`
+    (env e gets ``seed + e``).
+
+    Parameters
+    ----------
+    env : BatchTransportEnv
+    """
+
+    def __init__(self, env):
+        self.env = env
+        self.n_agents = env.n_agents
+        self.observation_layout = env.observation_layout
+        self._seed = None
+        B = env.num_envs
+        self._returns = np.zeros(B * self.n_agents)
+        self._lengths = np.zeros(B, dtype=np.int64)
+        self._t0 = time.perf_counter()
+        self._actions = None
+        super().__init__(B * self.n_agents, env.single_observation_space, env.single_action_space)
+
+    @property
+    def scenario(self):
+        return self.env.scenario
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        self._seed = seed
+        return [None if seed is None else seed + e for e in range(self.env.num_envs)]
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self.env.reset(seed=self._seed)
+        self._seed = None
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self._t0 = time.perf_counter()
+        return obs.reshape(self.num_envs, -1)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(
+            self.env.num_envs, self.n_agents, 4
+        )
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        obs, rew, term, trunc, info = self.env.step(self._actions)
+        self._actions = None
+        n = self.n_agents
+        rewards = rew.reshape(-1).astype(np.float32)
+        self._returns += rewards
+        self._lengths += 1
+        done = term | trunc
+        dones = np.repeat(done, n)
+        infos: list[dict] = [{} for _ in range(self.num_envs)]
+        if done.any():
+            final = info["final_obs"]
+            summary = info["episode_summary"]
+            elapsed = round(time.perf_counter() - self._t0, 6)
+            for e in np.nonzero(done)[0]:
+                record = {k: float(v[e]) for k, v in summary.items()}
+                for i in range(n):
+                    s = e * n + i
+                    infos[s] = {
+                        "terminal_observation": final[e, i].copy(),
+                        "TimeLimit.truncated": bool(trunc[e] and not term[e]),
+                        "episode": {"r": float(self._returns[s]), "l": int(self._lengths[e]),
+                                    "t": elapsed},
+                        "episode_summary": record,
+                    }
+                self._returns[e * n : (e + 1) * n] = 0.0
+                self._lengths[e] = 0
+        return obs.reshape(self.num_envs, -1), rewards, dones, infos
+
+    def close(self) -> None:
+        self.env.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list:
+        return [getattr(self.env, attr_name) for _ in self._idx(indices)]
+
+    def set_attr(self, attr_name: str, value, indices=None) -> None:
+        setattr(self.env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list:
+        return [getattr(self.env, method_name)(*method_args, **method_kwargs)
+                for _ in self._idx(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._idx(indices)]
+
+    def get_images(self) -> list:
+        return [None for _ in range(self.num_envs)]
+
+    def _idx(self, indices) -> list[int]:
+        total = getattr(self, "num_envs", self.env.num_envs * self.n_agents)
+        if indices is None:
+            return list(range(total))
+        return [indices] if isinstance(indices, int) else list(indices)
+
+
+def make_shared_vec_env(n_envs: int = 1, **kwargs) -> BatchAgentVecEnv:
+    """``n_envs`` envs of one batch (kwargs: :func:`env_kwargs`) as ``n_envs * n`` agent slots."""
+    from nmm_envs.envs.vector import BatchTransportEnv
+
+    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+        raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+    return BatchAgentVecEnv(BatchTransportEnv(num_envs=n_envs, **kwargs))
+
+
+def make_pettingzoo_vec_env(n_envs: int = 1, **kwargs) -> SharedAgentVecEnv:
+    """``n_envs`` flat-action :class:`CoopTransportEnv` as slots (the per-env adapter)."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     return SharedAgentVecEnv(

@@ -3,7 +3,8 @@
 Two modes:
 
 * ``shared`` (parameter sharing): one policy acts for every agent; the vector env's slots are
-  the agents of ``--n-envs`` PettingZoo envs (:class:`baselines.sb3_env.SharedAgentVecEnv`),
+  the agents of ``--n-envs`` envs of one natively batched env
+  (:class:`baselines.sb3_env.BatchAgentVecEnv`, ``--n-envs`` x n slots in one numpy step),
   each agent is rewarded with its own reward. ``--total-steps`` counts agent transitions.
 * ``central``: one policy on the Gymnasium joint view (``n * size`` observation, ``4 n``
   action, team-mean reward); ``--total-steps`` counts team steps.
@@ -220,7 +221,7 @@ def _make_venv(args):
     )
     if args.mode == "shared":
         venv = make_shared_vec_env(args.n_envs, **kwargs)
-        base = venv.envs[0]
+        base = venv.env
     else:
         venv = make_central_vec_env(args.n_envs, **kwargs)
         base = venv.envs[0].unwrapped.par_env

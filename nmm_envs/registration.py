@@ -8,7 +8,9 @@ PettingZoo (``pettingzoo.make("parallel" | "aec", id, **kwargs)``):
 
 Gymnasium (``gymnasium.make(id, **kwargs)``), the centralised view with joint spaces:
 ``nmm_envs/CentralCoopTransport-v0``, ``nmm_envs/CentralExampleA-v0``,
-``nmm_envs/CentralExampleB-v0``, ``nmm_envs/CentralProcedural-v0``.
+``nmm_envs/CentralExampleB-v0``, ``nmm_envs/CentralProcedural-v0``. Each also has a vector
+entry point, the natively batched :class:`~nmm_envs.envs.vector.CentralVectorEnv`:
+``gymnasium.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point", backend="ideal")``.
 """
 
 from __future__ import annotations
@@ -42,5 +44,8 @@ def register_all() -> None:
     for env_id, kwargs in GYMNASIUM_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(
-                env_id, entry_point="nmm_envs.envs.central:CentralTransportEnv", kwargs=kwargs
+                env_id,
+                entry_point="nmm_envs.envs.central:CentralTransportEnv",
+                vector_entry_point="nmm_envs.envs.vector:CentralVectorEnv",
+                kwargs=kwargs,
             )

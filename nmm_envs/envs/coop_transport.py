@@ -1,4 +1,4 @@
-"""The PettingZoo parallel environment (the real implementation; the AEC env derives from it)."""
+"""The PettingZoo parallel env: the batch-of-1 view of the env core (AEC derives from it)."""
 
 from __future__ import annotations
 
@@ -6,51 +6,17 @@ from collections.abc import Mapping
 
 import gymnasium
 import numpy as np
-from gymnasium.utils import EzPickle, seeding
+from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from ..sim.config import TeamInit
-from ..task.scenario import Scenario, example_a, example_b
-from ..task.transport import REWARD_TERMS, RewardWeights, TransportTask
-from .observation import ObservationLayout
+from ..task.library import SCENARIOS, resolve_scenario
+from ..task.transport import FAILURES, PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
+from .core import TransportCore
+from .options import ACTION_FORMATS, core_config
 
 __all__ = ["CoopTransportEnv", "SCENARIOS", "resolve_scenario"]
 
-SCENARIOS = {"example_a": example_a, "example_b": example_b}
-_PER_AGENT_METRICS = (
-    "ee_error",
-    "base_error",
-    "ee_velocity_error",
-    "base_velocity_error",
-    "internal_force",
-    "collision",
-)
-BACKENDS = ("pybullet", "ideal")
-ACTION_FORMATS = ("dict", "flat")
-
-
-def resolve_scenario(scenario) -> Scenario:
-    """A Scenario from a name (``"example_a"``, ``"example_b"``, ``"procedural:SEED"``)."""
-    if isinstance(scenario, Scenario):
-        return scenario
-    if isinstance(scenario, str):
-        if scenario in SCENARIOS:
-            return SCENARIOS[scenario]()
-        if scenario.startswith("procedural:"):
-            try:
-                seed = int(scenario.split(":", 1)[1])
-            except ValueError:
-                raise ValueError(
-                    f"bad procedural scenario name {scenario!r}; use 'procedural:SEED'"
-                ) from None
-            from ..task.procedural import procedural
-
-            return procedural(seed)
-        raise ValueError(
-            f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}, 'procedural:SEED' "
-            "or pass a Scenario"
-        )
-    raise TypeError(f"scenario must be a name or a Scenario, got {type(scenario).__name__}")
+_INFO_PER_AGENT = tuple(k for k in PER_AGENT_METRICS if k != "saturation")
 
 
 class CoopTransportEnv(ParallelEnv, EzPickle):
@@ -100,7 +66,13 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     ``procedural`` (draw a new scenario of ``procedural_config`` from the env's generator at
     every reset), ``procedural_config`` (a :class:`~nmm_envs.task.procedural.ProceduralConfig`
     with one team size; default 3 robots), ``init_noise`` (std of a Gaussian perturbation of the
-    initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames).
+    initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames),
+    ``neighbour_slots`` (None: one slot per other robot in index order; an int M: the M nearest
+    graph neighbours, so the observation does not depend on the team size).
+
+    ## Implementation
+    The batch-of-1 view of :class:`~nmm_envs.envs.core.TransportCore`, the same code that
+    steps thousands of envs at once in :class:`~nmm_envs.envs.vector.BatchTransportEnv`.
     """
 
     metadata = {
@@ -119,31 +91,19 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         preview_horizon: int = 5,
         obstacle_slots: int = 4,
         action_format: str = "dict",
-        reward_weights: RewardWeights | None = None,
+        reward_weights=None,
         terminate_on_collision: bool = False,
         procedural: bool = False,
         procedural_config=None,
         init_noise: float = 0.0,
         render_size: tuple[int, int] = (480, 360),
+        neighbour_slots: int | None = None,
     ):
         EzPickle.__init__(
-            self,
-            scenario,
-            backend,
-            render_mode,
-            max_cycles,
-            preview_horizon,
-            obstacle_slots,
-            action_format,
-            reward_weights,
-            terminate_on_collision,
-            procedural,
-            procedural_config,
-            init_noise,
-            render_size,
+            self, scenario, backend, render_mode, max_cycles, preview_horizon, obstacle_slots,
+            action_format, reward_weights, terminate_on_collision, procedural, procedural_config,
+            init_noise, render_size, neighbour_slots,
         )
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"unknown render_mode {render_mode!r}; "
@@ -153,51 +113,26 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             raise ValueError(
                 f"unknown action_format {action_format!r}; choose one of {ACTION_FORMATS}"
             )
-        if max_cycles is not None and (int(max_cycles) != max_cycles or max_cycles < 1):
-            raise ValueError(f"max_cycles must be a positive int, got {max_cycles!r}")
-        if int(obstacle_slots) != obstacle_slots or obstacle_slots < 0:
-            raise ValueError(f"obstacle_slots must be a non-negative int, got {obstacle_slots!r}")
-        if not (np.isfinite(init_noise) and init_noise >= 0):
-            raise ValueError(f"init_noise must be >= 0, got {init_noise!r}")
+        cfg = core_config(
+            scenario=scenario, backend=backend, max_cycles=max_cycles,
+            preview_horizon=preview_horizon, obstacle_slots=obstacle_slots,
+            reward_weights=reward_weights, terminate_on_collision=terminate_on_collision,
+            procedural=procedural, procedural_config=procedural_config, init_noise=init_noise,
+            neighbour_slots=neighbour_slots, gui=render_mode == "human",
+        )
+        self.core = TransportCore(cfg, 1)
         self.backend = backend
         self.render_mode = render_mode
         self.action_format = action_format
-        self.procedural = bool(procedural)
-        if self.procedural:
-            from ..task.procedural import ProceduralConfig
-
-            if procedural_config is None:
-                procedural_config = ProceduralConfig(n_robots=3)
-            elif not isinstance(procedural_config, ProceduralConfig):
-                raise TypeError("procedural_config must be a ProceduralConfig")
-            lo, hi = procedural_config.n_robots
-            if lo != hi:
-                raise ValueError(
-                    "procedural_config.n_robots must be one team size for fixed spaces, "
-                    f"got {lo}..{hi}; make one env per team size"
-                )
-        self.procedural_config = procedural_config
-        self.init_noise = float(init_noise)
+        self.procedural = cfg.procedural_config is not None
+        self.procedural_config = cfg.procedural_config
+        self.init_noise = cfg.init_noise
         self.render_size = tuple(render_size)
-        self._task_kwargs = dict(
-            preview_horizon=preview_horizon,
-            reward_weights=reward_weights,
-            terminate_on_collision=terminate_on_collision,
-        )
-        self._max_cycles_arg = max_cycles
-        self._np_random, self._np_random_seed = seeding.np_random(None)
-        if self.procedural:
-            from ..task.procedural import sample_scenario
-
-            first = sample_scenario(np.random.default_rng(0), self.procedural_config)
-        else:
-            first = resolve_scenario(scenario)
-        self._set_scenario(first)
-        n, k = first.n_robots, first.robot.n_arm_joints
+        n = self.core.n
         self.possible_agents = [f"nmm_{i}" for i in range(n)]
         self.agents = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self.observation_layout = ObservationLayout(n, k, int(preview_horizon), int(obstacle_slots))
+        self.observation_layout = self.core.layout
         size = self.observation_layout.size
         self.observation_spaces = {
             a: gymnasium.spaces.Box(-np.inf, np.inf, (size,), dtype=np.float32)
@@ -214,7 +149,6 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             make = lambda: gymnasium.spaces.Box(-1, 1, (4,), np.float32)  # noqa: E731
         self.action_spaces = {a: make() for a in self.possible_agents}
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * size,), dtype=np.float32)
-        self.world = None
         self._renderer = None
         self._finished = True
         self._obs = None
@@ -232,64 +166,50 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         return agent
 
     @property
+    def scenario(self):
+        """The scenario of the current (or, before the first reset, the first) episode."""
+        return self.core.scenarios[0]
+
+    @property
     def max_cycles(self) -> int:
-        return self._max_cycles
+        return int(self.core.max_cycles[0])
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        self._max_cycles_arg = self._max_cycles = int(value)
+        from .core import check_int
 
-    def _set_scenario(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        self.task = TransportTask(scenario, **self._task_kwargs)
-        self._max_cycles = int(self._max_cycles_arg or scenario.max_cycles)
+        value = check_int("max_cycles", value, 1)
+        self.core.config = type(self.core.config)(
+            **{**self.core.config.__dict__, "max_cycles": value}
+        )
+        self.core._max_cycles = np.full(1, value, dtype=np.int64)
+
+    @property
+    def world(self):
+        """The simulated world of the episode (PyBullet: the world itself; ideal: a view)."""
+        w = self.core.world
+        if w is None:
+            return None
+        return w.worlds[0] if hasattr(w, "worlds") else _EnvView(self.core)
+
+    @property
+    def task(self):
+        """The task of the episode as a single env sees it (references without the env axis)."""
+        return _EnvView(self.core)
 
     def reset(self, seed=None, options=None):
         if seed is not None:
-            self._np_random, self._np_random_seed = seeding.np_random(seed)
-        if self.procedural:
-            from ..task.procedural import sample_scenario
-
-            self._set_scenario(sample_scenario(self._np_random, self.procedural_config))
-        self.task.reset()
-        if self.world is not None:
-            self.world.close()
-        self.world = self._make_world()
+            self.core.seed(seed)
+        elif getattr(self, "_seeded", False) is False:
+            self.core.seed(None)
+        self._seeded = True
+        self.core.reset_envs([0])
         self.agents = list(self.possible_agents)
-        self._cycles = 0
         self._finished = False
-        self._state = self.world.state()
-        self._obs = self._observe()
-        infos = {a: {"placement": self.world.placement.adjustments} for a in self.agents}
+        self._obs = self.core.observe()[0]
+        adjustments = self.core.world.placements[0].adjustments
+        infos = {a: {"placement": adjustments} for a in self.agents}
         return self._obs_dict(), infos
-
-    def _make_world(self):
-        sc = self.scenario
-        init = sc.team_init()
-        if self.init_noise > 0:
-            n = sc.n_robots
-            init = TeamInit(
-                ee_pos=init.ee_pos + self._np_random.normal(0, self.init_noise, (n, 2)),
-                base_pos=init.base_pos + self._np_random.normal(0, self.init_noise, (n, 2)),
-                heading=init.heading,
-                ee_vel=init.ee_vel,
-                base_vel=init.base_vel,
-            )
-        cfg = sc.world_config()
-        if self.backend == "pybullet":
-            from ..sim.pybullet_world import PyBulletWorld
-
-            return PyBulletWorld(cfg, init, gui=self.render_mode == "human")
-        from ..sim.ideal_world import IdealWorld
-
-        return IdealWorld(cfg, init)
-
-    def _observe(self) -> np.ndarray:
-        sc = self.scenario
-        time_left = max(0.0, 1.0 - self._cycles * sc.control_period / sc.duration)
-        return self.observation_layout.build(
-            self._state, self.task.references, self.task._boxes, self.task.adjacency, time_left
-        )
 
     def _obs_dict(self) -> dict:
         return {a: self._obs[i] for i, a in enumerate(self.agents)}
@@ -335,43 +255,33 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                 "the episode has ended (or reset() was never called); call reset() first"
             )
         raw = self._parse_actions(actions)
-        applied = np.clip(raw, -1.0, 1.0)
-        clipped = np.sum(applied != raw, axis=1)
-        u = applied * self.scenario.u_max
-        prev = self._state
-        self._state = self.world.step(u[:, :2], u[:, 2:])
-        self._cycles += 1
-        outcome = self.task.advance(prev, self._state, applied, clipped)
-        self._obs = self._observe()
-        truncated = self._cycles >= self._max_cycles and not outcome.terminated
+        outcome, truncated, clipped = self.core.step(raw[None])
+        self._obs = self.core.observe()[0]
+        terminated, truncated = bool(outcome.terminated[0]), bool(truncated[0])
         obs = self._obs_dict()
-        rewards = {a: float(outcome.rewards[i]) for i, a in enumerate(self.agents)}
-        terms = {a: outcome.terminated for a in self.agents}
+        rewards = {a: float(r) for a, r in zip(self.agents, outcome.rewards[0].tolist(),
+                                                strict=True)}
+        terms = {a: terminated for a in self.agents}
         truncs = {a: truncated for a in self.agents}
-        m = outcome.metrics
-        shared = {
-            "sync_error": m["sync_error"],
-            "formation_error": m["formation_error"],
-            "formation_scale": m["formation_scale"],
-            "object_to_end": m["object_to_end"],
-            "delivered": outcome.delivered,
-            "failure": outcome.failure,
-        }
-        per_agent = {key: m[key].tolist() for key in _PER_AGENT_METRICS}
-        term_rows = {t: outcome.reward_terms[t].tolist() for t in REWARD_TERMS}
-        clipped_list = clipped.tolist()
+        failure = FAILURES[int(outcome.failure[0])]
+        delivered = bool(outcome.delivered[0])
+        shared = {k: float(v[0]) for k, v in outcome.shared.items() if k != "object_centroid_gap"}
+        shared.update(delivered=delivered, failure=failure)
+        per_agent = {key: outcome.per_agent[key][0].tolist() for key in _INFO_PER_AGENT}
+        term_rows = outcome.reward_terms[:, 0].tolist()
+        clipped_list = clipped[0].tolist()
         infos = {}
         for i, a in enumerate(self.agents):
             info = {
-                "reward_terms": {t: term_rows[t][i] for t in REWARD_TERMS},
+                "reward_terms": {t: term_rows[j][i] for j, t in enumerate(REWARD_TERMS)},
                 "clipped": int(clipped_list[i]),
             }
-            for key in _PER_AGENT_METRICS:
+            for key in _INFO_PER_AGENT:
                 info[key] = per_agent[key][i]
             info.update(shared)
             infos[a] = info
-        if outcome.terminated or truncated:
-            summary = self.task.episode_summary(outcome.delivered, outcome.failure)
+        if terminated or truncated:
+            summary = self.core.task.episode_summary(0, delivered, int(outcome.failure[0]))
             for a in self.agents:
                 infos[a]["episode"] = summary
             self._finished = True
@@ -392,24 +302,13 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                 "render() called without a render_mode; pass render_mode= to the constructor"
             )
             return None
-        if self.world is None:
+        if self.core.world is None:
             raise RuntimeError("call reset() before render()")
-        if self.backend == "pybullet":
-            if self.render_mode == "human":
-                return None  # the PyBullet GUI shows the world live
-            from ..render.camera import FollowCamera
-
-            if self._renderer is None:
-                self._renderer = FollowCamera(width=self.render_size[0], height=self.render_size[1])
-            return self._renderer.render(self.world.client, self._state)
-        from ..render.topdown import TopDownRenderer
-
-        if self._renderer is None or self._renderer.scenario is not self.scenario:
-            self._renderer = TopDownRenderer(
-                self.scenario, width=self.render_size[0], height=self.render_size[1]
-            )
-        refs = self.task.references
-        frame = self._renderer.render(self._state, ee_ref=refs.ee.pos, base_ref=refs.base.pos)
+        if self.backend == "pybullet" and self.render_mode == "human":
+            return None  # the PyBullet GUI shows the world live
+        frame, self._renderer = self.core.backend.render(
+            self.core, 0, self._renderer, self.render_size[0], self.render_size[1]
+        )
         if self.render_mode == "human":
             self._show(frame)
             return None
@@ -428,9 +327,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         plt.pause(1.0 / self.metadata["render_fps"])
 
     def close(self) -> None:
-        if self.world is not None:
-            self.world.close()
-            self.world = None
+        self.core.close()
         if self._renderer is not None and hasattr(self._renderer, "close"):
             self._renderer.close()
         self._renderer = None
@@ -439,3 +336,29 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
 
             plt.close(self._window[0])
             self._window = None
+
+
+class _EnvView:
+    """Env 0 of a core as the single-env code reads it (world ``state()``, task references)."""
+
+    def __init__(self, core: TransportCore):
+        self._core = core
+
+    def state(self):
+        return self._core.state.env(0)
+
+    @property
+    def placement(self):
+        return self._core.world.placements[0]
+
+    @property
+    def references(self):
+        return with_scale_matrix(self._core.task.references.env(0))
+
+    @property
+    def scenario(self):
+        return self._core.scenarios[0]
+
+    @property
+    def adjacency(self):
+        return self._core.task.adjacency[0]

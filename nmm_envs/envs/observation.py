@@ -23,9 +23,12 @@ name                      shape              content
 ``formation_scale``       (1,)               base formation scale Y (1 = untransformed)
 ``time_left``             (1,)               remaining fraction of the nominal duration
 ``neighbours``            (n-1, 11)          one slot per other robot, in index order: mask
-                                             (1 = neighbour on the graph), EE position minus
+                          or (M, 11)         (1 = neighbour on the graph), EE position minus
                                              own, EE velocity, base position minus own, base
-                                             velocity, sigma EE, sigma base; zeros when masked
+                                             velocity, sigma EE, sigma base; zeros when masked.
+                                             With ``neighbour_slots=M``: the graph neighbours,
+                                             nearest first, in M slots (fields by name:
+                                             ``NEIGHBOUR_FIELDS``)
 ``obstacles``             (K, 4)             K nearest obstacles to the base point: mask,
                                              closest point minus base_pos (2), signed distance
 ``object``                (7,)               object position minus own EE (2), cos, sin of its
@@ -39,8 +42,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sim.state import TeamState
-from ..task.geometry import Boxes
+from ..sim.batch_state import BatchState
+from ..sim.ideal_contacts import PaddedObstacles
+from ..task.geometry import signed_distance_to_boxes
 from ..task.transport import References
 
 __all__ = ["ObservationLayout", "NEIGHBOUR_FIELDS"]
@@ -67,10 +71,21 @@ class ObservationLayout:
     ----------
     n_robots, n_arm_joints, horizon, obstacle_slots : int
         n, k, H and K of the table in the module docstring.
+    neighbour_slots : int, optional
+        None (default): one neighbour slot per other robot, in index order (n - 1 slots).
+        An int M: M slots holding the robot's neighbours on the communication graph, nearest
+        first (by EE distance; ties by index), masked where there are fewer: the observation
+        no longer depends on the team size, so one policy serves teams of any size.
     """
 
-    def __init__(self, n_robots: int, n_arm_joints: int, horizon: int, obstacle_slots: int):
+    def __init__(self, n_robots: int, n_arm_joints: int, horizon: int, obstacle_slots: int,
+                 neighbour_slots: int | None = None):
         self.n, self.k, self.H, self.K = n_robots, n_arm_joints, horizon, obstacle_slots
+        self.neighbour_slots = neighbour_slots
+        self.neighbour_rows = n_robots - 1 if neighbour_slots is None else int(neighbour_slots)
+        self._others = np.array(
+            [[j for j in range(n_robots) if j != i] for i in range(n_robots)], dtype=np.int64
+        ).reshape(n_robots, n_robots - 1)
         h1 = horizon + 1
         self.fields: list[tuple[str, tuple[int, ...]]] = [
             ("ee_pos", (2,)),
@@ -88,7 +103,7 @@ class ObservationLayout:
             ("sigma", (2,)),
             ("formation_scale", (1,)),
             ("time_left", (1,)),
-            ("neighbours", (n_robots - 1, len(NEIGHBOUR_FIELDS))),
+            ("neighbours", (self.neighbour_rows, len(NEIGHBOUR_FIELDS))),
             ("obstacles", (obstacle_slots, 4)),
             ("object", (7,)),
             ("grasp", (4,)),
@@ -113,93 +128,119 @@ class ObservationLayout:
             name: obs[..., self.slices[name]].reshape(lead + shape) for name, shape in self.fields
         }
 
-    def build(
-        self, s: TeamState, refs: References, boxes: Boxes, adjacency: np.ndarray, time_left: float
-    ) -> np.ndarray:
-        """Observations of all agents, shape (n, size), float32."""
-        n = self.n
-        out = np.zeros((n, self.size), dtype=np.float64)
+    def build(self, s: BatchState, refs: References, obstacles: PaddedObstacles,
+              adjacency: np.ndarray, time_left: np.ndarray) -> np.ndarray:
+        """Observations of all agents of B envs, shape (B, n, size), float32.
+
+        Parameters
+        ----------
+        s : BatchState
+        refs : References
+            The task's batched references.
+        obstacles : PaddedObstacles
+            Every env's obstacles (padded).
+        adjacency : ndarray (B, n, n) of bool
+        time_left : ndarray (B,)
+        """
+        B, n = s.ee_pos.shape[:2]
+        out = np.zeros((B, n, self.size), dtype=np.float64)
 
         def put(name, value):
-            out[:, self.slices[name]] = np.asarray(value, dtype=np.float64).reshape(n, -1)
+            out[:, :, self.slices[name]] = np.asarray(value, dtype=np.float64).reshape(B, n, -1)
 
         put("ee_pos", s.ee_pos)
         put("ee_vel", s.ee_vel)
         put("base_pos", s.base_pos)
         put("base_vel", s.base_vel)
-        put("heading", np.stack([np.cos(s.heading), np.sin(s.heading)], axis=1))
+        put("heading", np.stack([np.cos(s.heading), np.sin(s.heading)], axis=-1))
         put("arm_angles", np.arctan2(np.sin(s.arm_angles), np.cos(s.arm_angles)))
         for part, own, now, ahead in (
             ("ee", s.ee_pos, refs.ee, refs.ee_preview),
             ("base", s.base_pos, refs.base, refs.base_preview),
         ):
-            pos = np.concatenate([now.pos[None], ahead.pos], axis=0) - own[None]  # (H+1, n, 2)
-            vel = np.concatenate([now.vel[None], ahead.vel], axis=0)
-            put(f"{part}_ref_pos", np.swapaxes(pos, 0, 1))
-            put(f"{part}_ref_vel", np.swapaxes(vel, 0, 1))
+            pos = np.concatenate([now.pos[:, None], ahead.pos], axis=1) - own[:, None]
+            vel = np.concatenate([now.vel[:, None], ahead.vel], axis=1)  # (B, H+1, n, 2)
+            put(f"{part}_ref_pos", np.swapaxes(pos, 1, 2))
+            put(f"{part}_ref_vel", np.swapaxes(vel, 1, 2))
             put(f"{part}_ref_acc", now.acc)
-        put("sigma", np.stack([refs.sigma_ee, refs.sigma_base], axis=1))
-        put("formation_scale", np.full(n, refs.scale[0, 0]))
-        put("time_left", np.full(n, time_left))
-        if n > 1:
-            idx = np.array([[j for j in range(n) if j != i] for i in range(n)])  # (n, n-1)
-            mask = adjacency[np.arange(n)[:, None], idx].astype(np.float64)
-            nb = (
-                np.concatenate(
-                    [
-                        mask[..., None],
-                        s.ee_pos[idx] - s.ee_pos[:, None],
-                        s.ee_vel[idx],
-                        s.base_pos[idx] - s.base_pos[:, None],
-                        s.base_vel[idx],
-                        refs.sigma_ee[idx][..., None],
-                        refs.sigma_base[idx][..., None],
-                    ],
-                    axis=-1,
-                )
-                * mask[..., None]
-            )
+        put("sigma", np.stack([refs.sigma_ee, refs.sigma_base], axis=-1))
+        put("formation_scale", np.broadcast_to(refs.scale[:, None], (B, n)))
+        put("time_left", np.broadcast_to(np.asarray(time_left, dtype=float)[:, None], (B, n)))
+        if n > 1 and self.neighbour_rows:
+            idx, mask = self._neighbours(s, adjacency)  # (B, n, M) each
+            bi = np.arange(B)[:, None, None]
+            nb = np.concatenate(
+                [
+                    mask[..., None],
+                    s.ee_pos[bi, idx] - s.ee_pos[:, :, None],
+                    s.ee_vel[bi, idx],
+                    s.base_pos[bi, idx] - s.base_pos[:, :, None],
+                    s.base_vel[bi, idx],
+                    refs.sigma_ee[bi, idx][..., None],
+                    refs.sigma_base[bi, idx][..., None],
+                ],
+                axis=-1,
+            ) * mask[..., None]
             put("neighbours", nb)
-        if self.K and len(boxes.centres):
-            put("obstacles", _nearest_obstacles(s.base_pos, boxes, self.K))
-        yaw = s.object_pose[2]
-        obj = np.concatenate(
-            [
-                s.object_pose[None, :2] - s.ee_pos,
-                np.tile([np.cos(yaw), np.sin(yaw), *s.object_vel], (n, 1)),
-            ],
-            axis=1,
-        )
+        if self.K and obstacles.valid.any():
+            put("obstacles", _nearest_obstacles(s.base_pos, obstacles, self.K))
+        yaw = s.object_pose[:, 2]
+        obj = np.empty((B, n, 7))
+        obj[..., :2] = s.object_pose[:, None, :2] - s.ee_pos
+        obj[..., 2] = np.cos(yaw)[:, None]
+        obj[..., 3] = np.sin(yaw)[:, None]
+        obj[..., 4:] = s.object_vel[:, None]
         put("object", obj)
-        grasp = np.concatenate(
-            [
-                s.internal_force,
-                np.linalg.norm(s.grasp_force, axis=1)[:, None],
-                np.full((n, 1), float(s.grasp_intact)),
-            ],
-            axis=1,
-        )
+        grasp = np.empty((B, n, 4))
+        grasp[..., :2] = s.internal_force
+        grasp[..., 2] = np.linalg.norm(s.grasp_force, axis=-1)
+        grasp[..., 3] = s.grasp_intact[:, None]
         put("grasp", grasp)
         return out.astype(np.float32)
 
+    def _neighbours(self, s: BatchState, adjacency: np.ndarray):
+        """Which robot fills each neighbour slot (B, n, M) and the slot's mask (B, n, M)."""
+        B, n = adjacency.shape[:2]
+        if self.neighbour_slots is None:  # every other robot, in index order
+            idx = np.broadcast_to(self._others, (B, n, n - 1))
+            mask = np.take_along_axis(adjacency, idx, axis=2).astype(np.float64)
+            return idx, mask
+        # graph neighbours, nearest first (EE distance; ties by index), padded with masked slots
+        gap = s.ee_pos[:, None, :, :] - s.ee_pos[:, :, None, :]
+        dist = np.where(adjacency, np.hypot(gap[..., 0], gap[..., 1]), np.inf)
+        order = np.argsort(dist, axis=2, kind="stable")
+        M = self.neighbour_slots
+        if M > n:
+            order = np.concatenate([order, np.broadcast_to(order[..., :1], (B, n, M - n))], 2)
+        idx = order[..., :M]
+        mask = np.isfinite(np.take_along_axis(dist, idx, axis=2))
+        if M > n:
+            mask[..., n:] = False
+        return idx, mask.astype(np.float64)
 
-def _nearest_obstacles(points: np.ndarray, boxes: Boxes, k: int) -> np.ndarray:
-    """(n, k, 4): mask, closest point minus the point (2), signed distance; nearest first."""
-    n = len(points)
-    dist = boxes.signed_distance(points)  # (n, K)
-    local = points[:, None, :] - boxes.centres[None]  # (n, K, 2)
-    yaw = boxes.yaw if boxes.yaw is not None else np.zeros(len(boxes.centres))
-    c, s_ = np.cos(yaw), np.sin(yaw)
+
+def _nearest_obstacles(points: np.ndarray, ob: PaddedObstacles, k: int) -> np.ndarray:
+    """(B, n, k, 4): mask, closest point minus the point (2), signed distance; nearest first."""
+    c_, h_, y_ = ob.centre[:, None], ob.half[:, None], ob.yaw[:, None]  # (B, 1, K, ...)
+    dist = signed_distance_to_boxes(points, c_, h_, y_)  # (B, n, K)
+    dist = np.where(ob.valid[:, None], dist, np.inf)
+    local = points[:, :, None, :] - c_
+    c, s_ = np.cos(y_), np.sin(y_)
     lx = c * local[..., 0] + s_ * local[..., 1]
     ly = -s_ * local[..., 0] + c * local[..., 1]
-    he = boxes.half_extents
-    qx, qy = np.clip(lx, -he[:, 0], he[:, 0]), np.clip(ly, -he[:, 1], he[:, 1])
-    closest = boxes.centres[None] + np.stack([c * qx - s_ * qy, s_ * qx + c * qy], axis=-1)
-    order = np.argsort(dist, axis=1)[:, :k]
-    rows = np.arange(n)[:, None]
-    out = np.zeros((n, k, 4))
-    m = order.shape[1]
-    out[:, :m, 0] = 1.0
-    out[:, :m, 1:3] = closest[rows, order] - points[:, None, :]
-    out[:, :m, 3] = dist[rows, order]
+    qx = np.clip(lx, -h_[..., 0], h_[..., 0])
+    qy = np.clip(ly, -h_[..., 1], h_[..., 1])
+    closest = c_ + np.stack([c * qx - s_ * qy, s_ * qx + c * qy], axis=-1)  # (B, n, K, 2)
+    order = np.argsort(dist, axis=2, kind="stable")[..., :k]
+    m = order.shape[2]
+    d = np.take_along_axis(dist, order, axis=2)
+    live = np.isfinite(d)
+    out = np.zeros(points.shape[:2] + (k, 4))
+    out[..., :m, 0] = live
+    out[..., :m, 1:3] = np.where(
+        live[..., None],
+        np.take_along_axis(closest, order[..., None], axis=2) - points[:, :, None, :],
+        0.0,
+    )
+    out[..., :m, 3] = np.where(live, d, 0.0)
     return out

@@ -96,28 +96,37 @@ class Disturbance:
             return self.amplitude * math.sin(self.omega * t + self.phase)
         return np.zeros(2)
 
-    def integrals(self, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def integrals(self, t0, dt):
         """Exact ``int_t0^t0+dt w`` and ``int_t0^t0+dt int_t0^s w`` over the window.
 
-        Returns the velocity increment (2,) and the position increment (2,) that ``w`` adds over
-        a step of length ``dt`` starting at ``t0`` from zero velocity.
+        Returns the velocity increment and the position increment that ``w`` adds over a step
+        of length ``dt`` starting at ``t0`` from zero velocity: (2,) each for scalar ``t0`` and
+        ``dt``, (..., 2) for arrays (they broadcast: one call serves a batch of envs, each at
+        its own time).
         """
-        a, b = max(t0, self.t_start), min(t0 + dt, self.t_end)
-        if b <= a:
-            return np.zeros(2), np.zeros(2)
+        t0 = np.asarray(t0, dtype=float)
+        te = t0 + np.asarray(dt, dtype=float)
+        a, b = np.maximum(t0, self.t_start), np.minimum(te, self.t_end)
+        live = b > a
+        b = np.where(live, b, a)
         w, ph = self.omega, self.phase
         if w == 0.0:
-            s = math.sin(ph)
-            dv = s * (b - a)
-            dx = s * ((t0 + dt - a) ** 2 - (t0 + dt - b) ** 2) / 2
-            return self.amplitude * dv, self.amplitude * dx
-        # velocity gained inside [a, b]: (cos(w a + ph) - cos(w b + ph)) / w
-        dv = (math.cos(w * a + ph) - math.cos(w * b + ph)) / w
-        # position at t0+dt: int_a^b (t0+dt - s) sin(w s + ph) ds
-        te = t0 + dt
-        prim = lambda s: -(te - s) * math.cos(w * s + ph) / w - math.sin(w * s + ph) / w**2  # noqa: E731
-        dx = prim(b) - prim(a)
-        return self.amplitude * dv, self.amplitude * dx
+            sin = math.sin(ph)
+            dv = sin * (b - a)
+            dx = sin * ((te - a) ** 2 - (te - b) ** 2) / 2
+        else:
+            ca, cb = np.cos(w * a + ph), np.cos(w * b + ph)
+            # velocity gained inside [a, b]; position at te: int_a^b (te - s) sin(w s + ph) ds
+            dv = (ca - cb) / w
+            dx = (-(te - b) * cb + (te - a) * ca) / w
+            dx = dx - (np.sin(w * b + ph) - np.sin(w * a + ph)) / w**2
+        dv = np.where(live, dv, 0.0)[..., None] * self.amplitude
+        dx = np.where(live, dx, 0.0)[..., None] * self.amplitude
+        return dv, dx
+
+    def key(self) -> tuple:
+        """A hashable identity of the disturbance (equal keys: the same w(t))."""
+        return (tuple(self.amplitude.tolist()), self.omega, self.phase, self.t_start, self.t_end)
 
 
 @dataclass(frozen=True)

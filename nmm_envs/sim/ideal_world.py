@@ -62,6 +62,12 @@ Everything else is read off that state:
 * ``torque_clipped`` is zero (the ideal model has no torques).
 
 The model is deterministic: identical commands give bitwise-identical trajectories.
+
+Batches: :class:`BatchIdealWorld` is the implementation. It advances B teams (one scenario
+family: same robots, team size, control period and disturbance; per-env obstacles, grasp
+points and start states) in one numpy pass, each env with its own clock, and re-places single
+envs on :meth:`BatchIdealWorld.reset_envs` (auto-reset). :class:`IdealWorld` is its
+batch-of-1 view with the :class:`~nmm_envs.sim.world.World` interface.
 """
 
 from __future__ import annotations
@@ -70,13 +76,16 @@ import math
 
 import numpy as np
 
+from .batch_state import BatchState
 from .config import TeamInit, WorldConfig
-from .geometry2d import base_footprint, capsules_overlap_rects, rects_overlap
+from .dynamics import NominalModel
+from .geometry2d import base_footprint
+from .ideal_contacts import PaddedObstacles, batch_contacts
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d, transform_points
-from .state import Contacts, TeamState
+from .state import TeamState
 from .world import World, place_team
 
-__all__ = ["IdealWorld", "heading_step"]
+__all__ = ["BatchIdealWorld", "IdealWorld", "heading_step"]
 
 _GRAVITY = 9.81
 _TWO_PI = 2.0 * math.pi
@@ -158,187 +167,287 @@ def heading_step(heading, base_vel, base_acc, duration: float, lookahead: float,
     return phi
 
 
-class IdealWorld(World):
-    """The team as the paper models it: exact double integrators plus the disturbance.
+
+def _shared_key(cfg: WorldConfig) -> tuple:
+    """What every env of a batch must share (the rest may differ per env)."""
+    dist = None if cfg.disturbance is None else cfg.disturbance.key()
+    return (cfg.robot, cfg.n_robots, cfg.control_period, cfg.physics_hz, cfg.grasp_stiffness,
+            cfg.grasp_force_limit, cfg.ideal_grasp_breaks, dist)
+
+
+class BatchIdealWorld:
+    """B teams as the paper models them, stepped together (see the module docstring).
 
     Parameters
     ----------
-    config : WorldConfig
-        Robot, object, obstacles, disturbance and control period. ``physics_hz`` only sets the
-        number of heading sub-steps (``config.substeps``).
-    init : TeamInit
-        Requested start state. The EEs start where asked (they are not moved onto the grasp
-        points); bases out of their arm's reach are moved (see ``self.placement``).
+    configs : sequence of WorldConfig
+        One per env. They must agree on the robot, the team size, the control period,
+        ``physics_hz``, the grasp stiffness and limit, ``ideal_grasp_breaks`` and the
+        disturbance; obstacles and the object (grasp points, mass) may differ.
+    inits : sequence of TeamInit
+        Requested start states, one per env.
     anchor_grasps_at_start : bool, keyword-only
-        If False (default), the grasps are the object's grasp points, so EEs that do not start
-        in the grasp formation start with a grasp force ``k * residual``. If True, each EE
-        grasps the object where it starts: the grasp points used for the fit and for the grasp
-        force are the initial EE positions in the initial fitted object frame, so the initial
-        internal force is zero and it measures the formation's deformation since the start.
-        (In the paper's examples the EEs start far from the grasp formation and converge to
-        it, so neither choice keeps the grasp force below the default limit there.)
+        See :class:`IdealWorld`.
 
     Attributes
     ----------
-    placement : InitialPlacement
-        The start state actually used.
-    grasp_points : ndarray (n, 2)
-        Grasp points used by the fit, object frame, m.
-    out_of_reach : ndarray (n,) of bool
-        Whether an EE was farther from its shoulder than ``robot.max_reach`` at a sub-step
-        sample of the last period (also flagged in ``singular``).
-    break_force : ndarray (n, 3) or None
-        The grasp forces (N) that broke the grasp, once it is broken.
+    num_envs : int
+    placements : list of InitialPlacement
+        The start state actually used by each env.
+    grasp_points : ndarray (B, n, 2)
+    out_of_reach : ndarray (B, n) of bool
+    break_force : ndarray (B, n, 3)
+        The grasp forces that broke each env's grasp (zeros while intact).
     """
 
     backend = "ideal"
 
-    def __init__(
-        self, config: WorldConfig, init: TeamInit, *, anchor_grasps_at_start: bool = False
-    ):
-        super().__init__(config, init)
-        self.placement = pl = place_team(config, init, ees_on_grasp_points=False)
-        rp, n = config.robot, config.n_robots
-        T = config.control_period
-        self._T = T
-        self._half_T2 = T * T / 2.0
-        self._d = rp.lookahead
-        self._S = config.substeps
-        self._reach_lo, self._reach_hi = rp.reach_interval()
+    def __init__(self, configs, inits, *, anchor_grasps_at_start: bool = False):
+        configs, inits = list(configs), list(inits)
+        if not configs:
+            raise ValueError("BatchIdealWorld needs at least one env (num_envs >= 1)")
+        if len(inits) != len(configs):
+            raise ValueError(f"got {len(configs)} configs but {len(inits)} initial states")
+        for i, c in enumerate(configs):
+            if not isinstance(c, WorldConfig):
+                raise TypeError(f"configs[{i}] must be a WorldConfig, got {type(c).__name__}")
+        cfg = self.config = configs[0]
+        self._key = _shared_key(cfg)
+        self.anchor = bool(anchor_grasps_at_start)
+        rp = cfg.robot
+        B, n = len(configs), cfg.n_robots
+        self.num_envs, self.n_robots = B, n
+        self.model = NominalModel(rp)
+        self._T = cfg.control_period
+        self._d, self._S = rp.lookahead, cfg.substeps
+        lo, hi = rp.reach_interval()
+        self._reach_sq = (lo * lo, hi * hi)
         self._max_reach = rp.max_reach
-        # state of the double integrators and the headings
-        self._ee_pos = pl.ee_pos.astype(float).copy()
-        self._ee_vel = pl.ee_vel.astype(float).copy()
-        self._base_pos = pl.base_pos.astype(float).copy()
-        self._base_vel = pl.base_vel.astype(float).copy()
-        self._heading = _wrap(pl.heading.astype(float))
-        if anchor_grasps_at_start:
-            pose = pl.object_pose
-            c, s = math.cos(pose[2]), math.sin(pose[2])
-            rel = self._ee_pos - pose[:2]
-            self.grasp_points = np.stack(
-                [c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1
-            )
-        else:
-            self.grasp_points = config.obj.grasp_points.copy()
-        self.grasp_points.setflags(write=False)
-        # static geometry
         self._fp_center, self._fp_half = base_footprint(rp)
         self._fp_radius = float(np.hypot(*self._fp_half))
-        self._obj_radius = float(np.hypot(*config.obj.box_half_extents))
-        obs = config.obstacles
-        self._obs_c = np.array([o.center for o in obs], dtype=float).reshape(-1, 2)
-        self._obs_h = np.array([o.half_extents for o in obs], dtype=float).reshape(-1, 2)
-        self._obs_yaw = np.array([o.yaw for o in obs], dtype=float)
-        self._obs_radius = np.hypot(self._obs_h[:, 0], self._obs_h[:, 1])
-        height = np.array([o.height for o in obs], dtype=float)
         k = rp.n_arm_joints
-        radii = np.array([rp.link_radius] * k + [rp.ee_radius])
-        self._arm_radii = radii
-        self._arm_mask = height[None, :] > rp.arm_height - radii[:, None]  # (k+1, K)
-        self._object_mask = height > rp.arm_height + rp.ee_radius
+        self._arm_radii = np.array([rp.link_radius] * k + [rp.ee_radius])
         self._link_lengths = np.array(rp.link_lengths, dtype=float)
-        self._weight_share = config.obj.mass * _GRAVITY / n
-        self._grasp_intact = True
-        self.break_force = None
-        self._object_pose = pl.object_pose.copy()
-        self._object_vel = np.zeros(3)
-        dist = np.linalg.norm(self._ee_pos - self._base_pos, axis=1)
-        self._reach_flag = (dist < self._reach_lo) | (dist > self._reach_hi)
-        self.out_of_reach = dist > self._max_reach
-        self._update_outputs()
+        self._closed = False
+        z2, zb = np.zeros((B, n, 2)), np.zeros((B, n), dtype=bool)
+        self._ee_pos = self._ee_vel = self._base_pos = self._base_vel = z2
+        self._heading = np.zeros((B, n))
+        self._reach_flag = self.out_of_reach = zb
+        self.grasp_points = z2
+        self._weight_share = np.zeros(B)
+        self._obj_box_center, self._obj_box_half = np.zeros((B, 2)), np.ones((B, 2))
+        self._obj_radius = np.zeros(B)
+        self.obstacles = PaddedObstacles(B)
+        self._arm_mask = np.zeros((B, k + 1, 0), dtype=bool)
+        self._object_mask = np.zeros((B, 0), dtype=bool)
+        self._intact = np.ones(B, dtype=bool)
+        self._object_pose = np.zeros((B, 3))
+        self.break_force = np.zeros((B, n, 3))
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.placements = [None] * B
+        self._out = None
+        self.reset_envs(np.arange(B), configs, inits)
+
+    # -- episodes -----------------------------------------------------------------------------
+    @property
+    def time(self) -> np.ndarray:
+        """Simulated time of every env, s (B,)."""
+        return self.steps * self._T
+
+    def reset_envs(self, index, configs, inits) -> BatchState:
+        """Start the envs ``index`` (ints) again from the given configs and start states."""
+        index = np.asarray(index, dtype=np.int64).ravel()
+        configs, inits = list(configs), list(inits)
+        if not (len(configs) == len(inits) == len(index)):
+            raise ValueError("reset_envs needs one config and one initial state per env index")
+        # rows are replaced in copies: read-outs handed out earlier never change
+        copy = lambda a: a.copy()  # noqa: E731
+        for name in ("_ee_pos", "_ee_vel", "_base_pos", "_base_vel", "_heading", "_reach_flag",
+                     "out_of_reach", "grasp_points", "_weight_share", "_obj_box_center",
+                     "_obj_box_half", "_obj_radius", "_intact", "_object_pose", "break_force",
+                     "steps", "_arm_mask", "_object_mask"):
+            setattr(self, name, copy(getattr(self, name)))
+        rp = self.config.robot
+        for b, cfg, init in zip(index, configs, inits, strict=True):
+            if not 0 <= b < self.num_envs:
+                raise ValueError(f"env index {b} out of range 0..{self.num_envs - 1}")
+            if not isinstance(cfg, WorldConfig):
+                raise TypeError(f"config of env {b} must be a WorldConfig")
+            if not isinstance(init, TeamInit):
+                raise TypeError(f"init of env {b} must be a TeamInit, got {type(init).__name__}")
+            if _shared_key(cfg) != self._key:
+                raise ValueError(
+                    f"env {b}: its WorldConfig differs from the batch's in what all envs must "
+                    "share (robot, team size, control period, physics rate, grasp stiffness "
+                    "and limit, ideal_grasp_breaks, disturbance)"
+                )
+            pl = place_team(cfg, init, ees_on_grasp_points=False)
+            self.placements[b] = pl
+            self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
+            self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
+            self._heading[b] = _wrap(pl.heading.astype(float))
+            if self.anchor:
+                self.grasp_points[b] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
+            else:
+                self.grasp_points[b] = cfg.obj.grasp_points
+            self._weight_share[b] = cfg.obj.mass * _GRAVITY / self.n_robots
+            self._obj_box_center[b] = cfg.obj.box_center
+            self._obj_box_half[b] = cfg.obj.box_half_extents
+            self._obj_radius[b] = float(np.hypot(*cfg.obj.box_half_extents))
+            self.obstacles.set(int(b), cfg.obstacles)
+            self._intact[b] = True
+            self._object_pose[b] = pl.object_pose
+            self.break_force[b] = 0.0
+            self.steps[b] = 0
+            dist_sq = np.sum((pl.ee_pos - pl.base_pos) ** 2, axis=1)
+            self._reach_flag[b] = (dist_sq < self._reach_sq[0]) | (dist_sq > self._reach_sq[1])
+            self.out_of_reach[b] = dist_sq > self._max_reach**2
+        h, valid = self.obstacles.height, self.obstacles.valid
+        self._arm_mask = (h[:, None, :] > rp.arm_height - self._arm_radii[None, :, None]) & (
+            valid[:, None, :]
+        )
+        self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
+        rows = slice(None) if len(index) == self.num_envs or self._out is None else index
+        self._store(rows, self._derive(rows))
+        return self.state()
 
     # -- dynamics -----------------------------------------------------------------------------
-    def _advance(self, u_task: np.ndarray, u_null: np.ndarray) -> None:
-        T, half_T2, S = self._T, self._half_T2, self._S
-        t0 = self.time
+    def step(self, u_task, u_null) -> BatchState:
+        """Hold the commands (B, n, 2) each, m/s^2, for one control period; the new state."""
+        if self._closed:
+            raise RuntimeError("step() called on a closed BatchIdealWorld")
+        shape = (self.num_envs, self.n_robots, 2)
+        u_t = _commands(u_task, shape, "u_task")
+        u_n = _commands(u_null, shape, "u_null")
+        T, S = self._T, self._S
         x_m, v_m, x_b, v_b = self._ee_pos, self._ee_vel, self._base_pos, self._base_vel
         # reach check at the sub-step samples (both outputs are quadratic in time)
-        s = (np.arange(1, S + 1) * (T / S))[:, None, None]
-        rel = (x_m - x_b) + (v_m - v_b) * s + (u_task - u_null) * (s * s / 2.0)
-        dw = self._disturbance_samples(t0, s[:, 0, 0])
-        if dw is not None:
-            rel = rel + dw[:, None, :]
-        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)  # (S, n)
-        self._reach_flag = np.any((dist < self._reach_lo) | (dist > self._reach_hi), axis=0)
-        self.out_of_reach = np.any(dist > self._max_reach, axis=0)
-        # heading over the period (uses the base point's velocity at the start)
-        self._heading = _wrap(heading_step(self._heading, v_b, u_null, T, self._d, S))
-        # exact double integrators
-        new_x_m = x_m + v_m * T + u_task * half_T2
-        new_v_m = v_m + u_task * T
+        s = np.arange(1, S + 1) * (T / S)
+        rel = (x_m - x_b)[None] + (v_m - v_b)[None] * s[:, None, None, None]
+        rel += (u_t - u_n)[None] * (s * s / 2.0)[:, None, None, None]  # (S, B, n, 2)
         dist_model = self.config.disturbance
+        t0 = self.time
+        live = None
         if dist_model is not None:
+            live = (t0 + T > dist_model.t_start) & (t0 < dist_model.t_end)
+            if live.any():
+                rel += dist_model.integrals(t0[None, :], s[:, None])[1][:, :, None, :]
+        d2 = rel[..., 0] ** 2 + rel[..., 1] ** 2  # (S, B, n)
+        self._reach_flag = np.any((d2 < self._reach_sq[0]) | (d2 > self._reach_sq[1]), axis=0)
+        self.out_of_reach = np.any(d2 > self._max_reach**2, axis=0)
+        # heading over the period (uses the base point's velocity at the start)
+        B, n = self.num_envs, self.n_robots
+        phi = heading_step(self._heading.ravel(), v_b.reshape(-1, 2), u_n.reshape(-1, 2), T,
+                           self._d, S)
+        self._heading = _wrap(phi).reshape(B, n)
+        # exact double integrators
+        half_T2 = T * T / 2.0
+        new_x_m = x_m + v_m * T + u_t * half_T2
+        new_v_m = v_m + u_t * T
+        if live is not None and live.any():
             dv, dx = dist_model.integrals(t0, T)
-            if dv.any() or dx.any():
-                new_x_m = new_x_m + dx
-                new_v_m = new_v_m + dv
+            new_x_m = new_x_m + dx[:, None, :]
+            new_v_m = new_v_m + dv[:, None, :]
         self._ee_pos, self._ee_vel = new_x_m, new_v_m
-        self._base_pos = x_b + v_b * T + u_null * half_T2
-        self._base_vel = v_b + u_null * T
-        self._update_outputs(check_break=True)
+        self._base_pos = x_b + v_b * T + u_n * half_T2
+        self._base_vel = v_b + u_n * T
+        self.steps = self.steps + 1
+        out = self._derive(slice(None))
+        if self.config.ideal_grasp_breaks:
+            self._check_breaks(out)
+        self._store(slice(None), out)
+        return self.state()
 
-    def _disturbance_samples(self, t0: float, s: np.ndarray) -> np.ndarray | None:
-        """Position increments (S, 2) the disturbance adds from t0 to t0 + s (or None)."""
-        w = self.config.disturbance
-        if w is None or w.t_end <= t0 or w.t_start >= t0 + self._T:
-            return None
-        return np.array([w.integrals(t0, float(si))[1] for si in s])
+    def _check_breaks(self, out: dict) -> None:
+        """Break the grasp of every intact env whose grasp force exceeds the limit."""
+        norm = np.linalg.norm(out["grasp_force"], axis=2)
+        breaking = self._intact & np.any(norm > self.config.grasp_force_limit, axis=1)
+        if not breaking.any():
+            return
+        self.break_force = self.break_force.copy()
+        self.break_force[breaking] = out["grasp_force"][breaking]
+        self._intact = self._intact & ~breaking
+        for key in ("object_vel", "grasp_force", "internal_force"):  # the peak stays
+            out[key] = np.where(breaking.reshape((-1,) + (1,) * (out[key].ndim - 1)), 0.0,
+                                out[key])
 
     # -- read-out -----------------------------------------------------------------------------
-    def _update_outputs(self, check_break: bool = False) -> None:
-        n = self.n_robots
+    def _derive(self, rows) -> dict:
+        """Everything read off the state, for the envs ``rows`` (slice or int array)."""
         model, d = self.model, self._d
-        phi = self._heading
+        phi = self._heading[rows]
+        x_m, v_m = self._ee_pos[rows], self._ee_vel[rows]
+        x_b, v_b = self._base_pos[rows], self._base_vel[rows]
+        R, n = phi.shape
         cos, sin = np.cos(phi), np.sin(phi)
-        x_b, v_b = self._base_pos, self._base_vel
-        self._axle = x_b - d * np.stack([cos, sin], axis=1)
-        self._yaw_rate = (-sin * v_b[:, 0] + cos * v_b[:, 1]) / d
-        arm = model.inverse_kinematics(x_b, phi, self._ee_pos, elbow=1.0)
-        self._arm = arm
+        axle = x_b - d * np.stack([cos, sin], axis=-1)
+        yaw_rate = (-sin * v_b[..., 0] + cos * v_b[..., 1]) / d
+        flat = R * n
+        arm = model.inverse_kinematics(x_b.reshape(flat, 2), phi.ravel(), x_m.reshape(flat, 2),
+                                       elbow=1.0)
         threshold = self.config.robot.singularity_threshold
-        fast = self._arm_rates_2link(cos, sin, arm) if model.k == 2 else None
-        if fast is not None and not np.any(fast[1] < threshold):
-            self._joint_vel, manip = fast
+        if model.k == 2:
+            joint_vel, manip = self._arm_rates_2link(cos.ravel(), sin.ravel(), arm, axle, x_b,
+                                                     v_b, v_m)
+            low = manip < threshold
         else:
-            kin = model.kinematics(self._axle, phi, arm, np.zeros((n, model.m)))
-            self._joint_vel = model.joint_velocities(kin, self._ee_vel, v_b)
-            manip = kin.manipulability
-        manip_low = manip < threshold
-        self._singular = self._reach_flag | manip_low | self.out_of_reach
-        # object and grasp
-        if self._grasp_intact:
-            pose = fit_rigid_2d(self.grasp_points, self._ee_pos)
-            fitted = transform_points(pose, self.grasp_points)
-            planar = self.config.grasp_stiffness * (fitted - self._ee_pos)
-            force = np.empty((n, 3))
-            force[:, :2] = planar
-            force[:, 2] = -self._weight_share
-            self._object_pose = pose
-            self._object_vel = rigid_velocity_2d(pose, self.grasp_points, self._ee_vel)
-            too_big = np.linalg.norm(force, axis=1) > self.config.grasp_force_limit
-            if check_break and self.config.ideal_grasp_breaks and np.any(too_big):
-                self._grasp_intact = False
-                self.break_force = force
-                self.break_force.setflags(write=False)
-                self._object_vel = np.zeros(3)
-                self._grasp_force = np.zeros((n, 3))
-                self._internal = np.zeros((n, 2))
+            joint_vel, manip, low = None, None, np.ones(flat, dtype=bool)
+        if low.any():  # the model's damped inverse where the closed form does not hold
+            idx = np.nonzero(low)[0]
+            kin = model.kinematics(axle.reshape(flat, 2)[idx], phi.ravel()[idx], arm[idx],
+                                   np.zeros((len(idx), model.m)))
+            thd = model.joint_velocities(kin, v_m.reshape(flat, 2)[idx], v_b.reshape(flat, 2)[idx])
+            if joint_vel is None:
+                joint_vel, manip = thd, kin.manipulability
             else:
-                self._grasp_force = force
-                self._internal = planar - planar.mean(axis=0)
-        self._contacts = self._compute_contacts(cos, sin, arm)
+                joint_vel[idx], manip[idx] = thd, kin.manipulability
+        singular = self._reach_flag[rows] | (manip < threshold).reshape(R, n) | self.out_of_reach[
+            rows]
+        # object and grasp (envs whose grasp broke keep their dropped object where it lies)
+        intact = self._intact[rows]
+        gp = self.grasp_points[rows]
+        pose = np.where(intact[:, None], fit_rigid_2d(gp, x_m), self._object_pose[rows])
+        planar = self.config.grasp_stiffness * (transform_points(pose, gp) - x_m)
+        keep = intact[:, None, None]
+        force = np.empty((R, n, 3))
+        force[..., :2] = planar
+        force[..., 2] = -self._weight_share[rows][:, None]
+        force = np.where(keep, force, 0.0)
+        internal = np.where(keep, planar - planar.mean(axis=1, keepdims=True), 0.0)
+        obj_vel = np.where(intact[:, None], rigid_velocity_2d(pose, gp, v_m), 0.0)
+        contacts = batch_contacts(self, rows, axle, phi, arm.reshape(R, n, -1), x_m, x_b, pose,
+                                  intact)
+        return dict(axle_pos=axle, yaw_rate=yaw_rate, arm_angles=arm.reshape(R, n, -1),
+                    joint_vel=joint_vel.reshape(R, n, -1), singular=singular, object_pose=pose,
+                    object_vel=obj_vel, grasp_force=force, internal_force=internal,
+                    peak_grasp_force=np.linalg.norm(force, axis=2), contacts=contacts)
 
-    def _arm_rates_2link(self, cos: np.ndarray, sin: np.ndarray, arm: np.ndarray):
-        """theta_dot (n, 4) and manipulability (n,) of two-link arms, in closed form.
+    def _store(self, rows, out: dict) -> None:
+        self._object_pose = out["object_pose"] if isinstance(rows, slice) else _set_rows(
+            self._object_pose, rows, out["object_pose"])
+        if isinstance(rows, slice) or self._out is None:
+            self._out = out
+            return
+        old = self._out
+        new = {k: _set_rows(old[k], rows, v) for k, v in out.items() if k != "contacts"}
+        oc, nc = old["contacts"], out["contacts"]
+        new["contacts"] = type(oc)(*(
+            _set_rows(getattr(oc, f), rows, getattr(nc, f))
+            for f in ("base_obstacle", "base_base", "arm_obstacle", "object_obstacle", "substeps")
+        ))
+        self._out = new
+
+    def _arm_rates_2link(self, cos, sin, arm, axle, x_b, v_b, v_m):
+        """theta_dot (R n, 4) and manipulability (R n,) of two-link arms, in closed form.
 
         Equal to :meth:`NominalModel.joint_velocities` wherever the arm is not singular (there
-        the model's weighted inverse is the exact inverse of the square Jacobian); callers use
-        the model itself when any robot is singular, so that the damping is the model's.
+        the model's weighted inverse is the exact inverse of the square Jacobian); the robots
+        below the singularity threshold get the model's damped inverse instead.
         """
         rp = self.config.robot
         l1, l2 = rp.link_lengths
-        x_b, v_b, v_m = self._base_pos, self._base_vel, self._ee_vel
+        x_b, v_b, v_m = x_b.reshape(-1, 2), v_b.reshape(-1, 2), v_m.reshape(-1, 2)
+        axle = axle.reshape(-1, 2)
         psi1 = np.arctan2(sin, cos) + arm[:, 0]
         psi2 = psi1 + arm[:, 1]
         e1 = l1 * np.stack([np.cos(psi1), np.sin(psi1)], axis=1)
@@ -347,7 +456,7 @@ class IdealWorld(World):
         v = cos * v_b[:, 0] + sin * v_b[:, 1]  # axle speed
         w = (-sin * v_b[:, 0] + cos * v_b[:, 1]) / self._d  # yaw rate
         r, b = rp.wheel_radius, rp.half_track
-        rel = tip - self._axle
+        rel = tip - axle
         # EE velocity with the arm joints locked, and the rest from the arm's 2x2 Jacobian
         rhs_x = v_m[:, 0] - (v * cos - w * rel[:, 1])
         rhs_y = v_m[:, 1] - (v * sin + w * rel[:, 0])
@@ -363,95 +472,124 @@ class IdealWorld(World):
         thd[:, 3] = (c1x * rhs_y - c1y * rhs_x) / safe
         return thd, manip
 
-    def _compute_contacts(self, cos: np.ndarray, sin: np.ndarray, arm: np.ndarray) -> Contacts:
-        """Contacts at the current state: bounding-circle broad phase, then exact tests."""
-        n = self.n_robots
-        phi = self._heading
-        fc = self._fp_center
-        offset = np.stack([cos * fc[0] - sin * fc[1], sin * fc[0] + cos * fc[1]], axis=1)
-        centers = self._axle + offset
-        half, r_fp = self._fp_half, self._fp_radius
-        base_base = np.zeros(n, dtype=bool)
-        if n > 1:
-            gap = centers[:, None] - centers[None, :]
-            near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (2.0 * r_fp) ** 2
-            np.fill_diagonal(near, False)
-            if near.any():
-                bb = rects_overlap(
-                    centers[:, None], half, phi[:, None], centers[None, :], half, phi[None, :]
-                )
-                base_base = (bb & near).any(axis=1)
-        K = len(self._obs_yaw)
-        if K == 0:
-            z = np.zeros(n, dtype=bool)
-            return Contacts(z, base_base, z.copy(), False)
-        oc, oh, oy, r_obs = self._obs_c, self._obs_h, self._obs_yaw, self._obs_radius
-        # bases
-        base_obstacle = np.zeros(n, dtype=bool)
-        gap = centers[:, None] - oc[None]
-        near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (r_fp + r_obs) ** 2  # (n, K)
-        if near.any():
-            hit = rects_overlap(centers[:, None], half, phi[:, None], oc[None], oh[None], oy[None])
-            base_obstacle = (hit & near).any(axis=1)
-        # arm: joints from the shoulder (X_b) out; the EE disc sits on X_m
-        arm_obstacle = np.zeros(n, dtype=bool)
-        rel = self._ee_pos - self._base_pos
-        arm_r = np.maximum(np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2), self._max_reach)
-        gap = self._base_pos[:, None] - oc[None]
-        near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (
-            arm_r[:, None] + self._arm_radii.max() + r_obs[None]
-        ) ** 2
-        near &= self._arm_mask.any(axis=0)[None]
-        if near.any():
-            psi = phi[:, None] + np.cumsum(arm, axis=1)  # (n, k)
-            steps = self._link_lengths * np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-            shoulder = self._base_pos[:, None]
-            joints = np.concatenate([shoulder, shoulder + np.cumsum(steps, axis=1)], axis=1)
-            starts = np.concatenate([joints[:, :-1], self._ee_pos[:, None]], axis=1)  # (n, k+1, 2)
-            ends = np.concatenate([joints[:, 1:], self._ee_pos[:, None]], axis=1)
-            hit = capsules_overlap_rects(
-                starts[:, :, None], ends[:, :, None], self._arm_radii[None, :, None], oc, oh, oy
-            )  # (n, k+1, K)
-            arm_obstacle = np.any(hit & self._arm_mask[None] & near[:, None], axis=(1, 2))
-        # object
-        pose = self._object_pose
-        obj = self.config.obj
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        bc = obj.box_center
-        oc_obj = np.array([pose[0] + c * bc[0] - s * bc[1], pose[1] + s * bc[0] + c * bc[1]])
-        mask = self._object_mask if self._grasp_intact else np.ones(K, dtype=bool)
-        gap = oc[mask] - oc_obj
-        object_obstacle = False
-        if np.any((gap[:, 0] ** 2 + gap[:, 1] ** 2) < (self._obj_radius + r_obs[mask]) ** 2):
-            hit = rects_overlap(oc_obj, obj.box_half_extents, pose[2], oc, oh, oy)
-            object_obstacle = bool(np.any(hit & mask))
-        return Contacts(base_obstacle, base_base, arm_obstacle, object_obstacle)
+    def state(self) -> BatchState:
+        """The current read-out of every env."""
+        o = self._out
+        B, n = self.num_envs, self.n_robots
+        zeros = np.zeros((B, n))
+        return BatchState(
+            time=self.time, ee_pos=self._ee_pos, ee_vel=self._ee_vel, base_pos=self._base_pos,
+            base_vel=self._base_vel, heading=self._heading, yaw_rate=o["yaw_rate"],
+            axle_pos=o["axle_pos"], lateral_slip=zeros, arm_angles=o["arm_angles"],
+            joint_vel=o["joint_vel"], object_pose=o["object_pose"], object_vel=o["object_vel"],
+            grasp_force=o["grasp_force"], internal_force=o["internal_force"],
+            grasp_intact=self._intact, contacts=o["contacts"], torque_clipped=zeros,
+            singular=o["singular"], peak_grasp_force=o["peak_grasp_force"],
+        )
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Mark the world closed (nothing to release); idempotent."""
+        self._closed = True
+
+
+def _set_rows(arr: np.ndarray, rows, value) -> np.ndarray:
+    out = arr.copy()
+    out[rows] = value
+    return out
+
+
+def _inverse(pose: np.ndarray) -> np.ndarray:
+    """The pose (3,) of the world frame in the frame ``pose`` (3,)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([-(c * pose[0] + s * pose[1]), s * pose[0] - c * pose[1], -pose[2]])
+
+
+def _commands(value, shape: tuple, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array of shape {shape}: {exc}") from None
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        b, i = np.nonzero(bad.any(axis=2))
+        raise ValueError(f"{name} contains NaN or inf in env {int(b[0])}, robot {int(i[0])}")
+    return arr
+
+
+class IdealWorld(World):
+    """The team as the paper models it: exact double integrators plus the disturbance.
+
+    The batch-of-1 view of :class:`BatchIdealWorld` (one implementation).
+
+    Parameters
+    ----------
+    config : WorldConfig
+        Robot, object, obstacles, disturbance and control period. ``physics_hz`` only sets the
+        number of heading sub-steps (``config.substeps``).
+    init : TeamInit
+        Requested start state. The EEs start where asked (they are not moved onto the grasp
+        points); bases out of their arm's reach are moved (see ``self.placement``).
+    anchor_grasps_at_start : bool, keyword-only
+        If False (default), the grasps are the object's grasp points, so EEs that do not start
+        in the grasp formation start with a grasp force ``k * residual``. If True, each EE
+        grasps the object where it starts: the grasp points used for the fit and for the grasp
+        force are the initial EE positions in the initial fitted object frame, so the initial
+        internal force is zero and it measures the formation's deformation since the start.
+
+    Attributes
+    ----------
+    placement : InitialPlacement
+        The start state actually used.
+    grasp_points : ndarray (n, 2)
+        Grasp points used by the fit, object frame, m.
+    out_of_reach : ndarray (n,) of bool
+        Whether an EE was farther from its shoulder than ``robot.max_reach`` at a sub-step
+        sample of the last period (also flagged in ``singular``).
+    break_force : ndarray (n, 3) or None
+        The grasp forces (N) that broke the grasp, once it is broken.
+    batch : BatchIdealWorld
+        The implementation (B = 1).
+    """
+
+    backend = "ideal"
+
+    def __init__(self, config: WorldConfig, init: TeamInit, *,
+                 anchor_grasps_at_start: bool = False):
+        super().__init__(config, init)
+        self.batch = BatchIdealWorld(
+            [config], [init], anchor_grasps_at_start=anchor_grasps_at_start
+        )
+
+    @property
+    def placement(self):
+        return self.batch.placements[0]
+
+    @property
+    def grasp_points(self) -> np.ndarray:
+        return self.batch.grasp_points[0]
+
+    @property
+    def out_of_reach(self) -> np.ndarray:
+        return self.batch.out_of_reach[0]
+
+    @property
+    def break_force(self):
+        return None if self.batch._intact[0] else self.batch.break_force[0]
+
+    def _advance(self, u_task: np.ndarray, u_null: np.ndarray) -> None:
+        self.batch.step(u_task[None], u_null[None])
 
     def state(self) -> TeamState:
         """The current state read-out (see the module docstring for what each field means)."""
-        n = self.n_robots
-        return TeamState(
-            time=self.time,
-            ee_pos=self._ee_pos,
-            ee_vel=self._ee_vel,
-            base_pos=self._base_pos,
-            base_vel=self._base_vel,
-            heading=self._heading,
-            yaw_rate=self._yaw_rate,
-            axle_pos=self._axle,
-            lateral_slip=np.zeros(n),
-            arm_angles=self._arm,
-            joint_vel=self._joint_vel,
-            object_pose=self._object_pose,
-            object_vel=self._object_vel,
-            grasp_force=self._grasp_force,
-            internal_force=self._internal,
-            grasp_intact=self._grasp_intact,
-            contacts=self._contacts,
-            torque_clipped=np.zeros(n),
-            singular=self._singular,
-        )
+        return self.batch.state().env(0)
 
     def close(self) -> None:
         """Mark the world closed (nothing to release); idempotent."""
         super().close()
+        self.batch.close()

@@ -98,6 +98,21 @@ class BaselineState:
     ddphi: np.ndarray
 
 
+def baseline_state(s, x0, x1, x2, x3, heading) -> BaselineState:
+    """The :class:`BaselineState` from X_r0 and its first three sigma derivatives (..., 2).
+
+    ``heading()`` returns phi_r (...,), called once the tangent is known to exist. The one home
+    of the tangent-angle derivatives (single baselines and batches of them use it).
+    """
+    sq = np.sum(x1 * x1, axis=-1)
+    if np.any(sq <= 1e-24):
+        raise ValueError("baseline velocity vanishes: tangent angle undefined")
+    c12 = _cross(x1, x2)
+    dphi = c12 / sq
+    ddphi = _cross(x1, x3) / sq - 2.0 * c12 * np.sum(x1 * x2, axis=-1) / sq**2
+    return BaselineState(s, x0, x1, x2, heading(), dphi, ddphi)
+
+
 class Baseline:
     """Interface of a baseline; subclasses implement ``position``, ``d1``, ``d2``, ``d3``."""
 
@@ -140,13 +155,7 @@ class Baseline:
         """
         s = _as_sigma(sigma)
         x0, x1, x2, x3 = self._all(s)
-        sq = np.sum(x1 * x1, axis=-1)
-        if np.any(sq <= 1e-24):
-            raise ValueError("baseline velocity vanishes: tangent angle undefined")
-        c12 = _cross(x1, x2)
-        dphi = c12 / sq
-        ddphi = _cross(x1, x3) / sq - 2.0 * c12 * np.sum(x1 * x2, axis=-1) / sq**2
-        return BaselineState(s, x0, x1, x2, self._raw_heading(s, x1), dphi, ddphi)
+        return baseline_state(s, x0, x1, x2, x3, lambda: self._raw_heading(s, x1))
 
     def curvature(self, sigma) -> np.ndarray:
         """Signed curvature of the path, shape (...,), 1/m (positive: turning left)."""

@@ -37,6 +37,7 @@ __all__ = [
     "points_near_boxes",
     "predict_detections",
     "detections_from_positions",
+    "signed_distance_to_boxes",
 ]
 
 
@@ -135,16 +136,8 @@ class Boxes:
         ndarray, shape (..., K)
             Signed distance, m (positive outside, negative inside).
         """
-        p = _as_points(points)
-        rel = p[..., None, :] - self.centres  # (..., K, 2)
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        lx = c * rel[..., 0] + s * rel[..., 1]  # world -> box frame, R(-yaw)
-        ly = -s * rel[..., 0] + c * rel[..., 1]
-        dx = np.abs(lx) - self.half_extents[:, 0]
-        dy = np.abs(ly) - self.half_extents[:, 1]
-        outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
-        inside = np.minimum(np.maximum(dx, dy), 0.0)
-        return outside + inside
+        return signed_distance_to_boxes(_as_points(points), self.centres, self.half_extents,
+                                        self.yaw)
 
     def disc_overlaps(self, centres: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
         """Whether discs overlap each box.
@@ -165,6 +158,24 @@ class Boxes:
         if not np.all(np.isfinite(r)) or np.any(r < 0.0):
             raise ValueError("disc radius must be finite and non-negative")
         return self.signed_distance(centres) < r[..., None]
+
+
+def signed_distance_to_boxes(points, centres, half_extents, yaw) -> np.ndarray:
+    """Signed distance (m) from points (..., 2) to boxes (..., K, 2), (..., K) (no checks).
+
+    The boxes' leading axes broadcast against the points' (a batch of envs passes its padded
+    per-env boxes with singleton axes), so one call serves every env. The one home of the
+    signed-distance formula of this module's conventions.
+    """
+    rel = points[..., None, :] - centres  # (..., K, 2)
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx = c * rel[..., 0] + s * rel[..., 1]  # world -> box frame, R(-yaw)
+    ly = -s * rel[..., 0] + c * rel[..., 1]
+    dx = np.abs(lx) - half_extents[..., 0]
+    dy = np.abs(ly) - half_extents[..., 1]
+    outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
+    inside = np.minimum(np.maximum(dx, dy), 0.0)
+    return outside + inside
 
 
 def box_signed_distance(

@@ -1,10 +1,12 @@
-"""The cooperative transport task: path parameters, references, rewards, metrics.
+"""The transport task of a batch of B envs: path parameters, references, rewards, metrics.
 
 :class:`TransportTask` is the part of the environment that is the same for every backend and
-every policy. It owns the path parameters sigma of the EE nodes (rigid structure) and of the
-base nodes (dynamic structure), updates them with eq. 27 and the base formation's transform with
-eq. 26, serves the reference states (current and a preview horizon), and turns each transition
-into per-agent rewards, step metrics and an episode summary.
+every policy, written once on arrays with a leading env axis (a single env is B = 1). It owns
+the path parameters sigma of the EE nodes (rigid structure) and of the base nodes (dynamic
+structure), updates them with eq. 27 and the base formation's transform with eq. 26, serves the
+reference states (current and a preview horizon), and turns each transition into per-agent
+rewards, step metrics and episode summaries. Every env has its own scenario of one family
+(same team size, control period and preview horizon).
 
 Timing of one control step k -> k+1 (T = control period):
 
@@ -12,10 +14,16 @@ Timing of one control step k -> k+1 (T = control period):
 2. the world advances with the step-k commands;
 3. ``sigma(k+1) = sigma(k) + clip(T v_s - gamma Z dl(k))`` with ``dl(k)`` the node-minus-robot
    error at step k (position and velocity), separately for the EE and the base nodes; sigma is
-   capped at the scenario's ``sigma_end``, where the reference stops (``sigma_dot = 0``);
+   capped at the scenario's ``sigma_end``, where the reference stops;
 4. the transform's count moves up (an obstacle is within the detection range of the unshrunk
    base formation, now or ``lookahead_steps`` ahead) or down;
 5. rewards and metrics compare the state at k+1 with the references at k+1.
+
+Reference velocities are derivatives of the served positions: the current node's velocity
+uses the path parameter's actual rate ``sigma_dot(k) = (sigma(k) - sigma(k-1)) / T`` (eq. 27's
+correction and the cap at the end included; ``v_s`` at the start), so a central difference of
+the served positions matches it to the discretisation error. The preview rows assume sigma
+advances at ``v_s`` from now on and serve ``v_s`` (0 past the end) with their positions.
 
 Rewards (per agent i, all terms <= 0 except the delivery bonus; weights in
 :class:`RewardWeights`)::
@@ -31,25 +39,30 @@ Rewards (per agent i, all terms <= 0 except the delivery bonus; weights in
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ..sim.batch_state import BatchState
+from ..sim.ideal_contacts import PaddedObstacles
 from ..sim.rigid_fit import transform_points
-from ..sim.state import TeamState
 from .baseline import BaselineState
-from .geometry import detections_from_positions
+from .baseline_batch import BaselineBatch
+from .geometry import signed_distance_to_boxes
 from .scenario import Scenario
-from .virtual_structure import (
-    FormationTransform,
-    PathParameterUpdate,
-    ReferenceState,
-    VirtualStructure,
-    compose_nodes,
-)
+from .virtual_structure import ReferenceState, compose_nodes, path_increment
 
-__all__ = ["RewardWeights", "References", "StepOutcome", "TransportTask", "REWARD_TERMS"]
+__all__ = [
+    "FAILURES",
+    "PER_AGENT_METRICS",
+    "REWARD_TERMS",
+    "SHARED_METRICS",
+    "SUMMARY_KEYS",
+    "References",
+    "RewardWeights",
+    "StepOutcome",
+    "TransportTask",
+]
 
 REWARD_TERMS = (
     "tracking",
@@ -60,6 +73,39 @@ REWARD_TERMS = (
     "internal_force",
     "terminal",
 )
+FAILURES = (None, "grasp_broken", "collision")
+"""Failure codes: index 0 is no failure."""
+PER_AGENT_METRICS = (
+    "ee_error",
+    "base_error",
+    "ee_velocity_error",
+    "base_velocity_error",
+    "internal_force",
+    "collision",
+    "saturation",
+)
+"""Step metrics with one value per agent, (B, n); m, m/s, N, bool, fraction."""
+SHARED_METRICS = (
+    "sync_error",
+    "formation_error",
+    "formation_scale",
+    "object_to_end",
+    "object_centroid_gap",
+)
+"""Step metrics with one value per env, (B,)."""
+_SUMS = ("ee_err", "base_err", "ee_vel_err", "base_vel_err", "sync_err", "formation_err")
+SUMMARY_KEYS = tuple(f"rms_{k}" for k in _SUMS) + (
+    "saturation_fraction",
+    "collision_steps",
+    "collision_substeps",
+    "peak_internal_force",
+    "peak_grasp_force",
+    "peak_abs_u",
+    "delivered",
+    "failure",
+    "steps",
+)
+"""Keys of an episode summary (:meth:`TransportTask.episode_summary`)."""
 
 
 @dataclass(frozen=True)
@@ -77,24 +123,26 @@ class RewardWeights:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+                raise TypeError(f"RewardWeights.{name} must be a number, got {value!r}")
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"RewardWeights.{name} must be finite and >= 0, got {value!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class References:
-    """Reference states served to the observation (n robots, H preview steps).
+    """Reference states served to the observation (B envs, n robots, H preview steps).
 
     Attributes
     ----------
     ee, base : ReferenceState
-        Current references of the EE nodes and the base nodes (arrays (n, 2)).
+        Current references of the EE nodes and the base nodes (arrays (B, n, ...)).
     ee_preview, base_preview : ReferenceState
-        References at steps k+1 .. k+H (arrays (H, n, 2)), assuming sigma advances at v_s and
-        the transform follows its predicted schedule.
-    scale : ndarray (2, 2)
-        Current base formation scale Y.
-    sigma_ee, sigma_base : ndarray (n,)
+        References at steps k+1 .. k+H (arrays (B, H, n, ...)), assuming sigma advances at v_s
+        and the transform follows its predicted schedule.
+    scale : ndarray (B,)
+        Current (uniform) base formation scale Y.
+    sigma_ee, sigma_base : ndarray (B, n)
         Current path parameters.
     """
 
@@ -106,44 +154,77 @@ class References:
     sigma_ee: np.ndarray
     sigma_base: np.ndarray
 
+    def env(self, b: int) -> References:
+        """The references of env ``b`` (leading axis dropped)."""
+        return _map(self, lambda a: a[b])
 
-@dataclass(frozen=True)
+
+def _map(obj, f):
+    """Apply ``f`` to every array of a (nested) frozen dataclass of arrays."""
+    kw = {}
+    for fl in fields(obj):
+        v = getattr(obj, fl.name)
+        kw[fl.name] = _map(v, f) if hasattr(v, "__dataclass_fields__") else f(v)
+    return type(obj)(**kw)
+
+
+def _splice(old, rows, new):
+    """A copy of ``old`` with the envs ``rows`` replaced by ``new`` (same dataclass type)."""
+    kw = {}
+    for fl in fields(old):
+        a, b = getattr(old, fl.name), getattr(new, fl.name)
+        if hasattr(a, "__dataclass_fields__"):
+            kw[fl.name] = _splice(a, rows, b)
+        else:
+            out = np.array(a, copy=True)
+            out[rows] = b
+            kw[fl.name] = out
+    return type(old)(**kw)
+
+
+@dataclass(frozen=True, eq=False)
 class StepOutcome:
-    """What one transition produced."""
+    """What one transition produced, per env.
+
+    Attributes
+    ----------
+    rewards : ndarray (B, n)
+    reward_terms : ndarray (len(REWARD_TERMS), B, n)
+        The terms, in ``REWARD_TERMS`` order; they sum to ``rewards``.
+    per_agent : dict of str to ndarray (B, n)
+        ``PER_AGENT_METRICS``.
+    shared : dict of str to ndarray (B,)
+        ``SHARED_METRICS``.
+    terminated, delivered : ndarray (B,) of bool
+    failure : ndarray (B,) of int
+        Index into ``FAILURES`` (0: none).
+    """
 
     rewards: np.ndarray
-    reward_terms: dict
-    metrics: dict
-    terminated: bool
-    delivered: bool
-    failure: str | None
-
-
-def _rows(ref: ReferenceState, index) -> ReferenceState:
-    return ReferenceState(
-        *(getattr(ref, f)[index] for f in ("sigma", "pos", "vel", "acc", "dpos_dsigma", "phi"))
-    )
-
-
-_row = _rows
-
-
-def _uniform(y: np.ndarray) -> bool:
-    """Whether a (2, 2) scale is a multiple of the identity."""
-    return y[0, 1] == 0.0 and y[1, 0] == 0.0 and y[0, 0] == y[1, 1]
+    reward_terms: np.ndarray
+    per_agent: dict
+    shared: dict
+    terminated: np.ndarray
+    delivered: np.ndarray
+    failure: np.ndarray
 
 
 def _take(b: BaselineState, index) -> BaselineState:
-    fields = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")
-    return BaselineState(*(getattr(b, f)[index] for f in fields))
+    return BaselineState(*(getattr(b, f.name)[index] for f in fields(b)))
+
+
+def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
+    return ReferenceState(*(getattr(ref, f.name)[index] for f in fields(ref)))
 
 
 class TransportTask:
-    """Task logic of one scenario (backend- and policy-independent).
+    """Task logic of B envs (backend- and policy-independent).
 
     Parameters
     ----------
-    scenario : Scenario
+    scenarios : Scenario or sequence of Scenario
+        One per env (a single Scenario: B = 1). All must share the team size, the control
+        period and the transform's ``lookahead_steps``.
     preview_horizon : int
         Number of future reference steps served (H >= 1; the MPC's prediction horizon).
     reward_weights : RewardWeights
@@ -155,244 +236,305 @@ class TransportTask:
 
     def __init__(
         self,
-        scenario: Scenario,
+        scenarios,
         preview_horizon: int = 5,
         reward_weights: RewardWeights | None = None,
         grasp_force_limit: float = 400.0,
         terminate_on_collision: bool = False,
     ):
-        if not isinstance(scenario, Scenario):
-            raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
-        if int(preview_horizon) != preview_horizon or preview_horizon < 1:
+        scenarios = [scenarios] if isinstance(scenarios, Scenario) else list(scenarios)
+        if not scenarios:
+            raise ValueError("TransportTask needs at least one scenario")
+        for i, sc in enumerate(scenarios):
+            if not isinstance(sc, Scenario):
+                raise TypeError(f"scenarios[{i}] must be a Scenario, got {type(sc).__name__}")
+        if isinstance(preview_horizon, bool) or int(preview_horizon) != preview_horizon or (
+            preview_horizon < 1
+        ):
             raise ValueError(f"preview_horizon must be a positive int, got {preview_horizon!r}")
-        self.scenario = sc = scenario
+        if reward_weights is not None and not isinstance(reward_weights, RewardWeights):
+            raise TypeError(
+                f"reward_weights must be a RewardWeights, got {type(reward_weights).__name__}"
+            )
+        first = scenarios[0]
+        self.num_envs, self.n = len(scenarios), first.n_robots
+        self.T = first.control_period
+        self.lookahead = first.transform.lookahead_steps
         self.horizon = int(preview_horizon)
         self.weights = reward_weights or RewardWeights()
         self.grasp_force_limit = float(grasp_force_limit)
         self.terminate_on_collision = bool(terminate_on_collision)
-        self.ee_structure = VirtualStructure(sc.baseline, sc.ee_offsets, sc.v_s)
-        self.base_structure = VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s)
-        tr = sc.transform
-        self.transform = FormationTransform(a=tr.a, b=tr.b, L=tr.L)
-        law = sc.path_law
-        self.path_law = PathParameterUpdate(
-            T=sc.control_period, v_s=sc.v_s, gamma=law.gamma, w_pos=law.w_pos, w_vel=law.w_vel
-        )
-        self.adjacency = sc.adjacency
-        iu = np.triu_indices(sc.n_robots, 1)
-        keep = self.adjacency[iu]
-        self.edges = (iu[0][keep], iu[1][keep])
-        self._boxes = sc.boxes
-        self._end = sc.baseline.position(np.array(sc.sigma_end))
-        self.reset()
+        B, n = self.num_envs, self.n
+        self.scenarios = [None] * B
+        self.baselines = BaselineBatch([sc.baseline for sc in scenarios])
+        self.obstacles = PaddedObstacles(B)
+        z = np.zeros(B)
+        self._ee_off, self._base_off = np.zeros((B, n, 2)), np.zeros((B, n, 2))
+        self._sigma_end, self._v_s = z.copy(), z.copy()
+        self._gamma, self._w_pos, self._w_vel = z.copy(), z.copy(), z.copy()
+        self._tr_a, self._tr_b, self._tr_L, self._range = z.copy(), z.copy(), z.copy(), z.copy()
+        self._tol, self._u_max, self._end = z.copy(), z.copy(), np.zeros((B, 2))
+        self._sig_init = np.zeros((B, 2, n))
+        self.adjacency = np.zeros((B, n, n), dtype=bool)
+        self._edges = self.adjacency.copy()
+        self._n_edges = z.copy()
+        self._refs = None
+        self.reset_envs(np.arange(B), scenarios)
 
     # ------------------------------------------------------------------------------------
-    def reset(self) -> References:
-        sc = self.scenario
-        self.sigma_ee = np.minimum(sc.sigma_ee_init.astype(float), sc.sigma_end)
-        self.sigma_base = np.minimum(sc.sigma_base_init.astype(float), sc.sigma_end)
-        self.transform.reset(0)
-        self.steps = 0
-        self._sums = {
-            k: 0.0
-            for k in (
-                "ee_err",
-                "base_err",
-                "ee_vel_err",
-                "base_vel_err",
-                "sync_err",
-                "formation_err",
+    def _load(self, b: int, sc: Scenario) -> None:
+        if sc.n_robots != self.n:
+            raise ValueError(
+                f"env {b}: scenario {sc.name!r} has {sc.n_robots} robots, the batch has {self.n}"
             )
-        }
-        self._count = 0
-        self._saturation = 0.0
-        self._collision_steps = 0
-        self._peak_force = 0.0
-        self._peak_u = 0.0
-        self._refs = self._references()
+        if sc.control_period != self.T or sc.transform.lookahead_steps != self.lookahead:
+            raise ValueError(
+                f"env {b}: scenario {sc.name!r} differs from the batch's control period or "
+                "transform lookahead_steps (all envs of a batch share them)"
+            )
+        self.scenarios[b] = sc
+        self._ee_off[b], self._base_off[b] = sc.ee_offsets, sc.base_offsets
+        self._sigma_end[b], self._v_s[b] = sc.sigma_end, sc.v_s
+        law, tr = sc.path_law, sc.transform
+        self._gamma[b], self._w_pos[b], self._w_vel[b] = law.gamma, law.w_pos, law.w_vel
+        self._tr_a[b], self._tr_b[b], self._tr_L[b] = tr.a, tr.b, tr.L
+        self._range[b] = tr.detection_range
+        self._tol[b], self._u_max[b] = sc.delivery_tolerance, sc.u_max
+        self._end[b] = sc.baseline.position(np.array(sc.sigma_end))
+        self._sig_init[b] = np.minimum(
+            np.stack([sc.sigma_ee_init, sc.sigma_base_init]).astype(float), sc.sigma_end
+        )
+        adj = sc.adjacency
+        self.adjacency[b] = adj
+        self._edges[b] = np.triu(adj, 1)
+        self._n_edges[b] = self._edges[b].sum()
+        self.obstacles.set(b, sc.obstacles)
+
+    def reset_envs(self, index, scenarios=None) -> References:
+        """Start the envs ``index`` again (with new scenarios for them, if given)."""
+        index = np.asarray(index, dtype=np.int64).ravel()
+        if scenarios is not None:
+            scenarios = list(scenarios)
+            if len(scenarios) != len(index):
+                raise ValueError("reset_envs needs one scenario per env index")
+            for name in ("_ee_off", "_base_off", "_sigma_end", "_v_s", "_gamma", "_w_pos",
+                         "_w_vel", "_tr_a", "_tr_b", "_tr_L", "_range", "_tol", "_u_max",
+                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges"):
+                setattr(self, name, getattr(self, name).copy())
+            for b, sc in zip(index, scenarios, strict=True):
+                self._load(int(b), sc)
+            self.baselines.set(index, [sc.baseline for sc in scenarios])
+        full = len(index) == self.num_envs
+        if full:
+            B = self.num_envs
+            self._sigma = np.zeros((B, 2, self.n))
+            self._rate = np.zeros((B, 2, self.n))
+            self.count = np.zeros(B, dtype=np.int64)
+            self.steps = np.zeros(B, dtype=np.int64)
+            self._acc = {k: np.zeros(B) for k in _SUMS + ("saturation", "peak_force",
+                                                          "peak_grasp", "peak_u")}
+            self._acc_int = {k: np.zeros(B, dtype=np.int64) for k in ("count", "collision_steps",
+                                                                       "collision_substeps")}
+        for arr in ("_sigma", "_rate", "count", "steps"):
+            setattr(self, arr, getattr(self, arr).copy())
+        self._sigma[index] = self._sig_init[index]
+        self._rate[index] = np.where(
+            self._sig_init[index] < self._sigma_end[index, None, None],
+            self._v_s[index, None, None],
+            0.0,
+        )
+        self.count[index] = 0
+        self.steps[index] = 0
+        for acc in (self._acc, self._acc_int):
+            for key in acc:
+                acc[key] = acc[key].copy()
+                acc[key][index] = 0
+        rows = slice(None) if full or self._refs is None else index
+        refs, near = self._references(rows)
+        if isinstance(rows, slice):
+            self._refs, self._near_now = refs, near
+        else:
+            self._refs = _splice(self._refs, rows, refs)
+            self._near_now = self._near_now.copy()
+            self._near_now[rows] = near
         return self._refs
 
     @property
     def references(self) -> References:
         return self._refs
 
-    def _references(self) -> References:
-        """References now and H steps ahead, and this step's detection, from one evaluation."""
-        sc, H, T, tr = (
-            self.scenario,
-            self.horizon,
-            self.scenario.control_period,
-            self.scenario.transform,
+    @property
+    def sigma_ee(self) -> np.ndarray:
+        return self._sigma[:, 0]
+
+    @property
+    def sigma_base(self) -> np.ndarray:
+        return self._sigma[:, 1]
+
+    def _references(self, rows):
+        """References now and H steps ahead, and this step's detection flags, for ``rows``."""
+        H, T, la = self.horizon, self.T, self.lookahead
+        sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
+        R = len(sigma)
+        valid = self.obstacles.valid[rows]
+        obstacles = bool(valid.any())
+        n_rows = H + 1 + (H + la if obstacles else 0)
+        step = np.arange(n_rows, dtype=float)[None, None, :, None] * (T * v_s)[:, None, None, None]
+        sig = np.minimum(sigma[:, :, None, :] + step, end[:, None, None, None])  # (R, 2, rows, n)
+        b = self.baselines.evaluate(sig, rows)
+        near = np.zeros((R, H + 1), dtype=bool)
+        if obstacles:  # the unshrunk base formation now and ahead
+            a = self._tr_a[rows]
+            unshrunk = compose_nodes(_take(b, (slice(None), 1)), self._base_off[rows][:, None],
+                                     0.0, 0.0, a[:, None, None], 0.0, 0.0, uniform=True).pos
+            ob = self.obstacles
+            d = signed_distance_to_boxes(unshrunk, ob.centre[rows][:, None, None],
+                                         ob.half[rows][:, None, None], ob.yaw[rows][:, None, None])
+            close = (d <= self._range[rows][:, None, None, None]) & valid[:, None, None, :]
+            hit = close.any(axis=(2, 3))  # (R, rows)
+            for j in range(H + 1):
+                near[:, j] = hit[:, j : j + la + 1].any(axis=1)
+        counts = np.empty((R, H + 2), dtype=np.int64)
+        counts[:, 0] = self.count[rows]
+        L = self._tr_L[rows]
+        for j in range(H + 1):
+            c = counts[:, j]
+            counts[:, j + 1] = np.where(near[:, j], np.minimum(c + 1, L), np.maximum(c - 1, 0))
+        scales = self._tr_a[rows][:, None] * (
+            1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
         )
-        obstacles = len(self._boxes.centres) > 0
-        rows = H + 1 + (H + tr.lookahead_steps if obstacles else 0)
-        steps = np.arange(rows)[:, None] * (T * sc.v_s)
-        # one baseline evaluation for both structures: sigma (2, rows, n) = [EE, base]
-        sig = np.minimum(
-            np.stack([self.sigma_ee, self.sigma_base])[:, None, :] + steps, sc.sigma_end
-        )
-        b = sc.baseline.evaluate(sig)
-        if obstacles:  # the unshrunk base formation now and ahead, as predict_detections sees it
-            unshrunk = compose_nodes(
-                _take(b, 1),
-                self.base_structure.offsets,
-                0.0,
-                0.0,
-                self.transform.base_scale,
-                0.0,
-                0.0,
-            ).pos
-            near = detections_from_positions(
-                unshrunk, self._boxes, tr.detection_range, H + 1, tr.lookahead_steps
-            )
-        else:
-            near = np.zeros(H + 1, dtype=bool)
-        self._near_now = bool(near[0])  # this step's detection flag, used by advance()
-        _, scales, rates = self.transform.schedule(near, T)  # (H+2, 2, 2), (H+1, 2, 2)
-        now = _take(b, (slice(None), slice(0, H + 1)))
-        sd = np.where(now.sigma < sc.sigma_end, sc.v_s, 0.0)[..., None]
-        ee = compose_nodes(_take(now, 0), self.ee_structure.offsets, sd[0], 0.0, 1.0, 0.0, 0.0)
-        if not rates.any() and _uniform(scales[0]):  # steady formation: a scalar scale
-            scale, rate = float(scales[0, 0, 0]), 0.0
-        else:
-            scale, rate = scales[: H + 1], rates[: H + 1]
-        base = compose_nodes(
-            _take(now, 1), self.base_structure.offsets, sd[1], 0.0, scale, rate, 0.0
-        )
-        return References(
-            _row(ee, 0),
-            _row(base, 0),
-            _rows(ee, slice(1, None)),
-            _rows(base, slice(1, None)),
-            scales[0],
-            self.sigma_ee.copy(),
-            self.sigma_base.copy(),
-        )
+        rates = np.diff(scales, axis=1) / T  # (R, H + 1)
+        now = _take(b, (slice(None), slice(None), slice(0, H + 1)))  # (R, 2, H+1, n)
+        sd = np.where(now.sigma < end[:, None, None, None], v_s[:, None, None, None], 0.0)
+        sd[:, :, 0] = self._rate[rows]
+        ee = compose_nodes(_take(now, (slice(None), 0)), self._ee_off[rows][:, None],
+                           sd[:, 0, ..., None], 0.0, 1.0, 0.0, 0.0)
+        base = compose_nodes(_take(now, (slice(None), 1)), self._base_off[rows][:, None],
+                             sd[:, 1, ..., None], 0.0, scales[:, : H + 1, None],
+                             rates[:, :, None], 0.0, uniform=True)
+        cur, ahead = (slice(None), 0), (slice(None), slice(1, None))
+        refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
+                          _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
+                          sigma[:, 1].copy())
+        return refs, near[:, 0]
 
     # ------------------------------------------------------------------------------------
-    def advance(
-        self, prev: TeamState, new: TeamState, actions: np.ndarray, clipped: np.ndarray
-    ) -> StepOutcome:
-        """Account for the transition ``prev -> new`` driven by ``actions``.
+    def advance(self, prev: BatchState, new: BatchState, actions: np.ndarray,
+                clipped: np.ndarray) -> StepOutcome:
+        """Account for the transitions ``prev -> new`` of every env driven by ``actions``.
 
         Parameters
         ----------
-        prev, new : TeamState
+        prev, new : BatchState
             States at steps k and k+1.
-        actions : ndarray (n, 4)
+        actions : ndarray (B, n, 4)
             Applied normalised actions (after clipping to [-1, 1]): task x, y, null x, y.
-        clipped : ndarray (n,)
+        clipped : ndarray (B, n)
             Number of action components that had to be clipped.
         """
-        sc, refs, law = self.scenario, self._refs, self.path_law
-        # both structures at once: leading axis [EE, base]
-        dl = law.error(
-            np.stack([refs.ee.pos, refs.base.pos]),
-            np.stack([refs.ee.vel, refs.base.vel]),
-            np.stack([prev.ee_pos, prev.base_pos]),
-            np.stack([prev.ee_vel, prev.base_vel]),
+        refs, T = self._refs, self.T
+        node_pos = np.stack([refs.ee.pos, refs.base.pos], axis=1)  # (B, 2, n, 2)
+        node_vel = np.stack([refs.ee.vel, refs.base.vel], axis=1)
+        dl = np.concatenate(
+            [node_pos - np.stack([prev.ee_pos, prev.base_pos], axis=1),
+             node_vel - np.stack([prev.ee_vel, prev.base_vel], axis=1)], axis=-1
         )
-        sigma = law.step(
-            np.stack([self.sigma_ee, self.sigma_base]), dl, np.stack([refs.ee.phi, refs.base.phi])
-        )
-        self.sigma_ee, self.sigma_base = np.minimum(sigma, sc.sigma_end)
-        self.transform.step(self._near_now)
-        self.steps += 1
-        self._refs = refs = self._references()
-        return self._score(new, refs, actions, clipped)
+        phi = np.stack([refs.ee.phi, refs.base.phi], axis=1)
+        col = (slice(None), None, None)
+        inc, _ = path_increment(dl, phi, (T * self._v_s)[col], self._gamma[col],
+                                self._w_pos[col], self._w_vel[col])
+        old = self._sigma
+        self._sigma = np.minimum(old + inc, self._sigma_end[col])
+        self._rate = (self._sigma - old) / T
+        c = self.count
+        self.count = np.where(self._near_now, np.minimum(c + 1, self._tr_L), np.maximum(c - 1, 0))
+        self.count = self.count.astype(np.int64)
+        self.steps = self.steps + 1
+        self._refs, self._near_now = self._references(slice(None))
+        return self._score(new, self._refs, actions, clipped)
 
-    def _score(
-        self, s: TeamState, refs: References, actions: np.ndarray, clipped: np.ndarray
-    ) -> StepOutcome:
-        sc, w = self.scenario, self.weights
-        own = np.stack([s.ee_pos, s.base_pos, s.ee_vel, s.base_vel])
-        diff = np.stack([refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel]) - own  # (4, n, 2)
-        sq = np.einsum("kni,kni->kn", diff, diff)
-        e_m, e_b, ev_m, ev_b = np.sqrt(sq)
-        a_ij = self.adjacency
-        dsm = refs.sigma_ee[:, None] - refs.sigma_ee[None, :]
-        dsb = refs.sigma_base[:, None] - refs.sigma_base[None, :]
-        sync_i = np.sum(a_ij * (dsm**2 + dsb**2), axis=1)
+    def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
+        w = self.weights
+        own = np.stack([s.ee_pos, s.base_pos, s.ee_vel, s.base_vel], axis=1)  # (B, 4, n, 2)
+        ref = np.stack([refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel], axis=1)
+        diff = ref - own
+        sq = np.einsum("bkni,bkni->bkn", diff, diff)
+        err = np.sqrt(sq)
+        dsm = refs.sigma_ee[:, :, None] - refs.sigma_ee[:, None, :]
+        dsb = refs.sigma_base[:, :, None] - refs.sigma_base[:, None, :]
+        sync_i = np.sum(self.adjacency * (dsm**2 + dsb**2), axis=2)
         c = s.contacts
         collided = c.base_obstacle | c.base_base | c.arm_obstacle
-        force = np.hypot(s.internal_force[:, 0], s.internal_force[:, 1])
-        i, j = self.edges
-        if len(i):
-            sync_edges = np.concatenate([np.abs(dsm[i, j]), np.abs(dsb[i, j])])
-            gap = diff[:2, j] - diff[:2, i]  # relative-position errors of both structures
-            form = np.sqrt(np.einsum("kei,kei->ke", gap, gap)).ravel()
-        else:
-            sync_edges = form = np.zeros(1)
-        held = transform_points(s.object_pose, sc.ee_offsets).mean(axis=0)
-        obj_gap = s.object_pose[:2] - self._end
-        object_to_end = math.hypot(obj_gap[0], obj_gap[1])
-        delivered = bool(
-            s.grasp_intact
-            and object_to_end <= sc.delivery_tolerance
-            and bool((refs.sigma_ee >= sc.sigma_end).all())
-        )
-        failure = None
-        if not s.grasp_intact:
-            failure = "grasp_broken"
-        elif self.terminate_on_collision and collided.any():
-            failure = "collision"
-        rows = np.empty((len(REWARD_TERMS), sc.n_robots))  # one row per term, REWARD_TERMS order
-        rows[0] = sq[0] + sq[1]
-        rows[0] *= -w.tracking
-        rows[1] = sq[2] + sq[3]
-        rows[1] *= -w.velocity
+        force = np.hypot(s.internal_force[..., 0], s.internal_force[..., 1])
+        E = self._edges
+        denom = np.maximum(2.0 * self._n_edges, 1.0)
+        sync_error = np.where(E, np.maximum(np.abs(dsm), np.abs(dsb)), 0.0).max(axis=(1, 2))
+        gap = diff[:, :2, None, :, :] - diff[:, :2, :, None, :]  # [i, j]: diff_j - diff_i
+        gap_sq = np.where(E[:, None], np.einsum("bkijd,bkijd->bkij", gap, gap), 0.0)
+        formation_error = np.sqrt(gap_sq).sum(axis=(1, 2, 3)) / denom
+        held = transform_points(s.object_pose, self._ee_off).mean(axis=1)
+        obj_gap = s.object_pose[:, :2] - self._end
+        object_to_end = np.hypot(obj_gap[:, 0], obj_gap[:, 1])
+        delivered = (s.grasp_intact & (object_to_end <= self._tol)
+                     & np.all(refs.sigma_ee >= self._sigma_end[:, None], axis=1))
+        failure = np.where(~s.grasp_intact, 1, 0)
+        if self.terminate_on_collision:
+            failure = np.where((failure == 0) & collided.any(axis=1), 2, failure)
+        rows = np.empty((len(REWARD_TERMS),) + collided.shape)  # REWARD_TERMS order
+        rows[0] = (sq[:, 0] + sq[:, 1]) * -w.tracking
+        rows[1] = (sq[:, 2] + sq[:, 3]) * -w.velocity
         rows[2] = sync_i * -w.synchronisation
-        rows[3] = np.einsum("ni,ni->n", actions, actions) * -w.effort
+        rows[3] = np.einsum("bni,bni->bn", actions, actions) * -w.effort
         rows[4] = collided * -w.collision
         rows[5] = (force / self.grasp_force_limit) ** 2 * -w.internal_force
-        rows[6] = w.delivery * delivered - w.failure * (failure is not None)
-        terms = dict(zip(REWARD_TERMS, rows, strict=True))
+        rows[6] = (w.delivery * delivered - w.failure * (failure > 0))[:, None]
         rewards = rows.sum(axis=0)
-        sat = clipped / actions.shape[1]
-        centroid_gap = held - s.ee_pos.mean(axis=0)
-        metrics = {
-            "ee_error": e_m,
-            "base_error": e_b,
-            "ee_velocity_error": ev_m,
-            "base_velocity_error": ev_b,
-            "sync_error": float(sync_edges.max()),
-            "formation_error": float(form.sum() / form.size),
-            "saturation": sat,
-            "collision": collided,
-            "internal_force": force,
-            "object_to_end": object_to_end,
-            "object_centroid_gap": math.hypot(centroid_gap[0], centroid_gap[1]),
-            "formation_scale": float(refs.scale[0, 0]),
-            "delivered": delivered,
-        }
-        mean_sq = sq.sum(axis=1) / sq.shape[1]
-        sums = self._sums
-        sums["ee_err"] += float(mean_sq[0])
-        sums["base_err"] += float(mean_sq[1])
-        sums["ee_vel_err"] += float(mean_sq[2])
-        sums["base_vel_err"] += float(mean_sq[3])
-        sums["sync_err"] += float(sync_edges @ sync_edges) / sync_edges.size
-        sums["formation_err"] += float(form @ form) / form.size
-        self._count += 1
-        self._saturation += float(sat.sum()) / sat.size
-        self._collision_steps += int(collided.any())
-        self._peak_force = max(self._peak_force, float(force.max()))
-        self._peak_u = max(self._peak_u, float(np.abs(actions).max()) * sc.u_max)
-        return StepOutcome(
-            rewards, terms, metrics, delivered or failure is not None, delivered, failure
-        )
+        sat = clipped / actions.shape[2]
+        centroid_gap = held - s.ee_pos.mean(axis=1)
+        per_agent = dict(ee_error=err[:, 0], base_error=err[:, 1], ee_velocity_error=err[:, 2],
+                         base_velocity_error=err[:, 3], internal_force=force, collision=collided,
+                         saturation=sat)
+        shared = dict(sync_error=sync_error, formation_error=formation_error,
+                      formation_scale=refs.scale, object_to_end=object_to_end,
+                      object_centroid_gap=np.hypot(centroid_gap[:, 0], centroid_gap[:, 1]))
+        mean_sq = sq.mean(axis=2)
+        acc, acc_i = self._acc, self._acc_int
+        for j, key in enumerate(("ee_err", "base_err", "ee_vel_err", "base_vel_err")):
+            acc[key] = acc[key] + mean_sq[:, j]
+        acc["sync_err"] = acc["sync_err"] + np.sum(E * (dsm**2 + dsb**2), axis=(1, 2)) / denom
+        acc["formation_err"] = acc["formation_err"] + gap_sq.sum(axis=(1, 2, 3)) / denom
+        acc["saturation"] = acc["saturation"] + sat.mean(axis=1)
+        acc["peak_force"] = np.maximum(acc["peak_force"], force.max(axis=1))
+        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], s.peak_grasp_force.max(axis=1))
+        acc["peak_u"] = np.maximum(acc["peak_u"], np.abs(actions).max(axis=(1, 2)) * self._u_max)
+        acc_i["count"] = acc_i["count"] + 1
+        acc_i["collision_steps"] = acc_i["collision_steps"] + collided.any(axis=1)
+        acc_i["collision_substeps"] = acc_i["collision_substeps"] + c.substeps
+        return StepOutcome(rewards, rows, per_agent, shared, delivered | (failure > 0),
+                           delivered, failure)
 
-    def episode_summary(self, delivered: bool, failure: str | None) -> dict:
-        """Aggregates over the episode so far (RMS over steps and robots)."""
-        k = max(self._count, 1)
-        rms = {f"rms_{name}": float(np.sqrt(v / k)) for name, v in self._sums.items()}
-        return {
-            **rms,
-            "saturation_fraction": self._saturation / k,
-            "collision_steps": self._collision_steps,
-            "peak_internal_force": self._peak_force,
-            "peak_abs_u": self._peak_u,
-            "delivered": bool(delivered),
-            "failure": failure,
-            "steps": self.steps,
-        }
+    def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
+        """Aggregates over env ``b``'s episode so far (RMS over steps and robots).
+
+        Keys ``SUMMARY_KEYS``; ``failure`` is the failure's name or None.
+        """
+        acc, acc_i = self._acc, self._acc_int
+        k = max(int(acc_i["count"][b]), 1)
+        out = {f"rms_{name}": float(np.sqrt(acc[name][b] / k)) for name in _SUMS}
+        out.update(
+            saturation_fraction=float(acc["saturation"][b]) / k,
+            collision_steps=int(acc_i["collision_steps"][b]),
+            collision_substeps=int(acc_i["collision_substeps"][b]),
+            peak_internal_force=float(acc["peak_force"][b]),
+            peak_grasp_force=float(acc["peak_grasp"][b]),
+            peak_abs_u=float(acc["peak_u"][b]),
+            delivered=bool(delivered),
+            failure=FAILURES[int(failure)],
+            steps=int(self.steps[b]),
+        )
+        return out
+
+
+def with_scale_matrix(refs: References) -> References:
+    """Single-env references whose ``scale`` is the (2, 2) matrix ``Y`` (older interface)."""
+    return replace(refs, scale=float(refs.scale) * np.eye(2))

@@ -52,6 +52,7 @@ __all__ = [
     "reference_nodes",
     "rotation",
     "transform_scale",
+    "path_increment",
     "update_path_parameter",
 ]
 
@@ -157,22 +158,25 @@ def reference_nodes(baseline: Baseline, offsets, sigma, sigma_dot=1.0, scale=1.0
     return compose_nodes(baseline.evaluate(s), l, sd, sdd, scale, scale_rate, scale_accel)
 
 
-def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_rate, scale_accel
-                  ) -> ReferenceState:
+def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_rate, scale_accel,
+                  uniform: bool = False) -> ReferenceState:
     """The node formulas of :func:`reference_nodes` on an evaluated baseline (no checks).
 
     ``b`` holds the baseline at the nodes' sigmas (leading shape (..., n)), ``offsets`` is a
-    validated (n, 2) array and ``sd``, ``sdd`` are sigma_dot and sigma_ddot with a trailing
-    axis of length 1. Callers that evaluate one baseline for several structures at once (the
-    env does, every step) use this to skip the repeated evaluation and validation.
+    validated (n, 2) array (or (..., n, 2), broadcasting against ``b``: per-env formations of a
+    batch) and ``sd``, ``sdd`` are sigma_dot and sigma_ddot with a trailing axis of length 1.
+    With ``uniform`` the scale, its rate and its acceleration are arrays of uniform (scalar)
+    scales broadcasting against ``b.phi`` (e.g. (B, rows, 1): one per env and step) instead of
+    :func:`as_scale_matrix` inputs. Callers that evaluate one baseline for several structures
+    at once (the env does, every step) use this to skip the repeated evaluation and validation.
     """
     l = offsets
     c, sn = np.cos(b.phi), np.sin(b.phi)  # (..., n)
 
     def rotated(scale_like):
         # R(phi) Y l, written out: Y l per node, then the rotation (no 2x2 matrix products)
-        if np.ndim(scale_like) == 0:  # uniform scale: the common case, kept cheap
-            yx, yy = scale_like * l[:, 0], scale_like * l[:, 1]
+        if np.ndim(scale_like) == 0 or uniform:  # uniform scale: the common case, kept cheap
+            yx, yy = scale_like * l[..., 0], scale_like * l[..., 1]
         else:
             y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
             yx = y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1]
@@ -444,14 +448,45 @@ class PathParameterUpdate:
         dl = np.asarray(dl, dtype=float)
         if dl.shape[-1:] != (4,) or not np.all(np.isfinite(dl)):
             raise ValueError(f"dl must be finite with shape (..., 4), got {dl.shape}")
-        nominal = self.T * self.v_s
-        raw = nominal + np.sum(self.gradient(phi, gamma) * dl, axis=-1)
-        lo, hi = self.min_rate * nominal, self.max_rate * nominal
-        return np.clip(raw, lo, hi), (raw < lo) | (raw > hi)
+        g = np.asarray(self.gamma if gamma is None else gamma, dtype=float)
+        if not np.all(np.isfinite(g)) or np.any(g < 0.0):
+            raise ValueError("gamma must be finite and non-negative")
+        return path_increment(dl, phi, self.T * self.v_s, g, self.w_pos, self.w_vel,
+                              self.min_rate, self.max_rate)
 
     def step(self, sigma, dl, phi, gamma=None) -> np.ndarray:
         """``sigma(k+1)`` (...,) from ``sigma(k)`` (...,), ``dl`` (..., 4) and ``phi`` (...,)."""
         return _as_sigma(sigma) + self.increment(dl, phi, gamma)[0]
+
+
+def path_increment(dl, phi, nominal, gamma, w_pos, w_vel, min_rate=0.0, max_rate=2.0):
+    """Eq. 27's clipped increment, the one formula both the env and the MPC use (no checks).
+
+    ``clip(nominal - gamma Z dl, min_rate nominal, max_rate nominal)`` with
+    ``Z dl = w_pos t . dl[:2] + w_vel t . dl[2:]`` and ``t = (cos phi, sin phi)``.
+
+    Parameters
+    ----------
+    dl : ndarray (..., 4)
+        Node-minus-robot position and velocity errors, m and m/s.
+    phi : ndarray (...,)
+        Baseline tangent angles at the nodes, rad.
+    nominal, gamma, w_pos, w_vel : float or ndarray broadcasting to (...,)
+        ``T v_s`` (sigma per step), the gain and the weights (per env in a batch).
+    min_rate, max_rate : float
+        Bounds as multiples of ``nominal``.
+
+    Returns
+    -------
+    increment : ndarray (...,)
+    clipped : ndarray (...,) of bool
+        Where the bound is active.
+    """
+    c, s = np.cos(phi), np.sin(phi)
+    proj = w_pos * (c * dl[..., 0] + s * dl[..., 1]) + w_vel * (c * dl[..., 2] + s * dl[..., 3])
+    raw = nominal - gamma * proj
+    lo, hi = min_rate * nominal, max_rate * nominal
+    return np.clip(raw, lo, hi), (raw < lo) | (raw > hi)
 
 
 def update_path_parameter(sigma, dl, phi, law: PathParameterUpdate | None = None, gamma=None

@@ -1,0 +1,185 @@
+"""The env core: B envs of one scenario family stepped together (world batch + task + observation).
+
+:class:`TransportCore` is the one implementation behind every API of the package: the native
+batched env (:mod:`~nmm_envs.envs.vector`), the Gymnasium vector env of the centralised view,
+the SB3 agent-slot VecEnv (``baselines.sb3_env``) and the PettingZoo env (B = 1). One step of
+all B envs is one pass through the world batch (:mod:`~nmm_envs.envs.backends`), the task
+(:class:`~nmm_envs.task.transport.TransportTask`) and the observation builder
+(:class:`~nmm_envs.envs.observation.ObservationLayout`), with no Python loop over envs or agents
+on the ideal backend.
+
+Every env has its own random generator, seeded ``seed + b`` by ``reset(seed=seed)``, which
+draws its start perturbation (``init_noise``) and, for the procedural family, its scenario at
+every reset: env b of a batch seeded s is the single env seeded s + b, across auto-resets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from ..sim.config import TeamInit
+from ..task.scenario import Scenario
+from ..task.transport import TransportTask
+from .backends import get_backend
+from .observation import ObservationLayout
+
+__all__ = ["CoreConfig", "TransportCore", "check_int"]
+
+
+def check_int(name: str, value, low: int, allow_none: bool = False):
+    """``value`` as an int >= low (ValueError/TypeError naming ``name`` otherwise)."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """What the env constructors pass to the core (validated there)."""
+
+    scenario: Scenario | None
+    procedural_config: object | None
+    backend: str
+    preview_horizon: int
+    obstacle_slots: int
+    neighbour_slots: int | None
+    reward_weights: object | None
+    terminate_on_collision: bool
+    init_noise: float
+    max_cycles: int | None
+    gui: bool = False
+    workers: int = 0
+
+
+class TransportCore:
+    """B envs (see the module docstring).
+
+    Parameters
+    ----------
+    config : CoreConfig
+    num_envs : int
+        B >= 1.
+    """
+
+    def __init__(self, config: CoreConfig, num_envs: int):
+        self.config = config
+        self.num_envs = B = check_int("num_envs", num_envs, 1)
+        self.backend = get_backend(config.backend)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(B)]
+        if config.procedural_config is not None:
+            from ..task.procedural import sample_scenario
+
+            first = sample_scenario(np.random.default_rng(0), config.procedural_config)
+        else:
+            first = config.scenario
+        self.first_scenario = first
+        self.scenarios = [first] * B
+        self.n = first.n_robots
+        self.layout = ObservationLayout(self.n, first.robot.n_arm_joints, config.preview_horizon,
+                                        config.obstacle_slots, config.neighbour_slots)
+        self.task = TransportTask(
+            self.scenarios, preview_horizon=config.preview_horizon,
+            reward_weights=config.reward_weights,
+            grasp_force_limit=first.world_config().grasp_force_limit,
+            terminate_on_collision=config.terminate_on_collision,
+        )
+        self.world = None
+        self.cycles = np.zeros(B, dtype=np.int64)
+        self._duration = np.full(B, first.duration)
+        self._max_cycles = np.full(B, self._cycles_of(first), dtype=np.int64)
+        self._u_max = np.full(B, first.u_max)
+        self.state = None
+        self.obs = None
+
+    def _cycles_of(self, sc: Scenario) -> int:
+        return int(self.config.max_cycles or sc.max_cycles)
+
+    @property
+    def max_cycles(self) -> np.ndarray:
+        """Episode length of every env, steps (B,)."""
+        return self._max_cycles
+
+    def seed(self, seed: int | None) -> None:
+        """Env b's generator from ``seed + b`` (fresh entropy for None)."""
+        for b in range(self.num_envs):
+            self._rngs[b] = seeding.np_random(None if seed is None else seed + b)[0]
+
+    def _draw(self, b: int):
+        """Env b's next scenario and start state, from its generator."""
+        rng = self._rngs[b]
+        if self.config.procedural_config is not None:
+            from ..task.procedural import sample_scenario
+
+            sc = sample_scenario(rng, self.config.procedural_config)
+        else:
+            sc = self.config.scenario
+        init = sc.team_init()
+        noise = self.config.init_noise
+        if noise > 0:
+            n = sc.n_robots
+            init = TeamInit(
+                ee_pos=init.ee_pos + rng.normal(0, noise, (n, 2)),
+                base_pos=init.base_pos + rng.normal(0, noise, (n, 2)),
+                heading=init.heading, ee_vel=init.ee_vel, base_vel=init.base_vel,
+            )
+        return sc, init
+
+    def reset_envs(self, index) -> None:
+        """Start the envs ``index`` again (drawing from their generators); observations follow."""
+        index = np.asarray(index, dtype=np.int64).ravel()
+        drawn = [self._draw(int(b)) for b in index]
+        scs = [sc for sc, _ in drawn]
+        configs = [sc.world_config() for sc in scs]
+        inits = [init for _, init in drawn]
+        procedural = self.config.procedural_config is not None
+        for b, sc in zip(index, scs, strict=True):
+            self.scenarios[b] = sc
+        if procedural:
+            for name in ("_duration", "_max_cycles", "_u_max"):
+                setattr(self, name, getattr(self, name).copy())
+            for b, sc in zip(index, scs, strict=True):
+                self._duration[b], self._u_max[b] = sc.duration, sc.u_max
+                self._max_cycles[b] = self._cycles_of(sc)
+        if self.world is None or len(index) == self.num_envs:
+            if self.world is not None:
+                self.world.close()
+            self.world = self.backend.make(configs, inits, gui=self.config.gui,
+                                           workers=self.config.workers)
+            self.state = self.world.state()
+        else:
+            self.state = self.world.reset_envs(index, configs, inits)
+        self.task.reset_envs(index, scs if procedural else None)
+        self.cycles = self.cycles.copy()
+        self.cycles[index] = 0
+
+    def observe(self) -> np.ndarray:
+        """Observations (B, n, size), float32, of the current state."""
+        T = self.task.T
+        time_left = np.maximum(0.0, 1.0 - self.cycles * T / self._duration)
+        self.obs = self.layout.build(self.state, self.task.references, self.task.obstacles,
+                                     self.task.adjacency, time_left)
+        return self.obs
+
+    def step(self, raw: np.ndarray):
+        """Advance every env with validated actions (B, n, 4); (outcome, truncated, clipped)."""
+        applied = np.clip(raw, -1.0, 1.0)
+        clipped = np.sum(applied != raw, axis=2)
+        u = applied * self._u_max[:, None, None]
+        prev = self.state
+        self.state = self.world.step(u[..., :2], u[..., 2:])
+        self.cycles = self.cycles + 1
+        outcome = self.task.advance(prev, self.state, applied, clipped)
+        truncated = (self.cycles >= self._max_cycles) & ~outcome.terminated
+        return outcome, truncated, clipped
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None

@@ -1,0 +1,135 @@
+"""The state read-out of a batch of B teams (leading env axis), and its conversions.
+
+:class:`BatchState` holds the fields of :class:`~nmm_envs.sim.state.TeamState` with a leading
+env axis: B envs of n robots each. The ideal backend produces it directly (one numpy pass for
+all envs); the PyBullet backend stacks its worlds' ``TeamState`` (:meth:`BatchState.stack`).
+The task layer consumes only this type. Arrays are fresh every step and read-only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .state import Contacts, TeamState
+
+__all__ = ["BatchContacts", "BatchState"]
+
+
+def _freeze(obj) -> None:
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
+
+
+@dataclass(frozen=True, eq=False)
+class BatchContacts:
+    """Contacts of the last control period, per env (see :class:`~.state.Contacts`).
+
+    Attributes
+    ----------
+    base_obstacle, base_base, arm_obstacle : ndarray (B, n) of bool
+    object_obstacle : ndarray (B,) of bool
+    substeps : ndarray (B,) of int
+        Physics substeps of the period with any contact.
+    """
+
+    base_obstacle: np.ndarray
+    base_base: np.ndarray
+    arm_obstacle: np.ndarray
+    object_obstacle: np.ndarray
+    substeps: np.ndarray
+
+    def __post_init__(self) -> None:
+        _freeze(self)
+
+    def env(self, b: int) -> Contacts:
+        """The contacts of env ``b``."""
+        return Contacts(
+            self.base_obstacle[b],
+            self.base_base[b],
+            self.arm_obstacle[b],
+            bool(self.object_obstacle[b]),
+            int(self.substeps[b]),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class BatchState:
+    """Read-out of B teams after a control period (n robots, k arm joints, m = 2 + k).
+
+    Every field is the :class:`~.state.TeamState` field of the same name with a leading env
+    axis: ``time`` (B,), ``ee_pos``/``ee_vel``/``base_pos``/``base_vel``/``axle_pos`` (B, n, 2),
+    ``heading``/``yaw_rate``/``lateral_slip``/``torque_clipped``/``peak_grasp_force`` (B, n),
+    ``singular`` (B, n) bool, ``arm_angles`` (B, n, k), ``joint_vel`` (B, n, m),
+    ``object_pose``/``object_vel`` (B, 3), ``grasp_force`` (B, n, 3), ``internal_force``
+    (B, n, 2), ``grasp_intact`` (B,) bool, ``contacts`` :class:`BatchContacts`. Units as in
+    ``TeamState``.
+    """
+
+    time: np.ndarray
+    ee_pos: np.ndarray
+    ee_vel: np.ndarray
+    base_pos: np.ndarray
+    base_vel: np.ndarray
+    heading: np.ndarray
+    yaw_rate: np.ndarray
+    axle_pos: np.ndarray
+    lateral_slip: np.ndarray
+    arm_angles: np.ndarray
+    joint_vel: np.ndarray
+    object_pose: np.ndarray
+    object_vel: np.ndarray
+    grasp_force: np.ndarray
+    internal_force: np.ndarray
+    grasp_intact: np.ndarray
+    contacts: BatchContacts
+    torque_clipped: np.ndarray
+    singular: np.ndarray
+    peak_grasp_force: np.ndarray
+
+    def __post_init__(self) -> None:
+        _freeze(self)
+
+    @property
+    def num_envs(self) -> int:
+        return self.ee_pos.shape[0]
+
+    @property
+    def n_robots(self) -> int:
+        return self.ee_pos.shape[1]
+
+    def env(self, b: int) -> TeamState:
+        """The :class:`~.state.TeamState` of env ``b``."""
+        kw = {f.name: getattr(self, f.name)[b] for f in fields(self) if f.name != "contacts"}
+        kw["time"] = float(kw["time"])
+        kw["grasp_intact"] = bool(kw["grasp_intact"])
+        return TeamState(contacts=self.contacts.env(b), **kw)
+
+    @classmethod
+    def stack(cls, states: list[TeamState]) -> BatchState:
+        """One batch from B single-world read-outs (all with the same team size)."""
+        if not states:
+            raise ValueError("BatchState.stack needs at least one state")
+        kw = {}
+        for f in fields(TeamState):
+            if f.name == "contacts":
+                continue
+            vals = [getattr(s, f.name) for s in states]
+            if f.name == "peak_grasp_force":
+                vals = [
+                    np.linalg.norm(s.grasp_force, axis=1) if v is None else v
+                    for s, v in zip(states, vals, strict=True)
+                ]
+            kw[f.name] = np.array(vals) if np.ndim(vals[0]) == 0 else np.stack(vals)
+        c = [s.contacts for s in states]
+        contacts = BatchContacts(
+            np.stack([x.base_obstacle for x in c]),
+            np.stack([x.base_base for x in c]),
+            np.stack([x.arm_obstacle for x in c]),
+            np.array([x.object_obstacle for x in c], dtype=bool),
+            np.array([x.substeps for x in c], dtype=np.int64),
+        )
+        return cls(contacts=contacts, **kw)

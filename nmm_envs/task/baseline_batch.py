@@ -1,0 +1,120 @@
+"""The baselines of a batch of envs, evaluated in one call (leading env axis).
+
+A batch of ``ExampleA``/``ExampleB`` envs shares one baseline object and evaluates it directly;
+a procedural batch holds a different polyline per env, stacked into padded arrays (corners
+padded with zero velocity change, which contribute exactly nothing) so that one numpy pass
+evaluates them all. Any other mix falls back to one call per env (documented, slower).
+The formulas are those of :class:`~.baseline.PiecewiseLinearBaseline`; the tangent-angle
+derivatives come from :func:`~.baseline.baseline_state`, their one home.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .baseline import Baseline, BaselineState, PiecewiseLinearBaseline, _ramp_terms, baseline_state
+
+__all__ = ["BaselineBatch"]
+
+_PAD_KNOT = 1e18  # sigma of a padding corner: never reached, so its ramp is identically zero
+
+
+class BaselineBatch:
+    """Baselines of B envs.
+
+    Parameters
+    ----------
+    baselines : sequence of Baseline
+        One per env (the same object repeated for a shared path).
+    """
+
+    def __init__(self, baselines):
+        self._items = list(baselines)
+        if not self._items:
+            raise ValueError("BaselineBatch needs at least one baseline")
+        for i, b in enumerate(self._items):
+            if not isinstance(b, Baseline):
+                raise TypeError(f"baselines[{i}] must be a Baseline, got {type(b).__name__}")
+        self._rebuild()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, b: int) -> Baseline:
+        return self._items[b]
+
+    def set(self, index, baselines) -> None:
+        """Replace the baselines of the envs ``index`` (auto-reset of procedural envs)."""
+        for b, bl in zip(np.atleast_1d(index), baselines, strict=True):
+            self._items[int(b)] = bl
+        self._rebuild()
+
+    @property
+    def mode(self) -> str:
+        """``"shared"``, ``"stacked"`` or ``"loop"``: how :meth:`evaluate` works."""
+        return self._mode
+
+    def _rebuild(self) -> None:
+        first = self._items[0]
+        if all(b is first for b in self._items):
+            self._mode = "shared"
+            return
+        if not all(isinstance(b, PiecewiseLinearBaseline) for b in self._items):
+            self._mode = "loop"
+            return
+        self._mode = "stacked"
+        B = len(self._items)
+        C = max(len(b._w) for b in self._items)
+        self._s0 = np.array([b._s[0] for b in self._items])
+        self._p0 = np.stack([b._p[0] for b in self._items])
+        self._v0 = np.stack([b._v[0] for b in self._items])
+        self._cs = np.full((B, C), _PAD_KNOT)
+        self._w = np.ones((B, C))
+        self._dv = np.zeros((B, C, 2))
+        self._theta = np.zeros((B, C + 1))
+        for i, b in enumerate(self._items):
+            c = len(b._w)
+            self._cs[i, :c], self._w[i, :c], self._dv[i, :c] = b._s[1:-1], b._w, b._dv
+            self._theta[i, : c + 1] = b._theta
+            self._theta[i, c + 1 :] = b._theta[-1]
+
+    def evaluate(self, sigma: np.ndarray, rows=slice(None)) -> BaselineState:
+        """All baseline quantities at ``sigma`` (R, ...): env ``rows[r]``'s at ``sigma[r]``.
+
+        ``rows`` (a slice or int array, default all B envs) says which envs the leading axis
+        of ``sigma`` holds.
+        """
+        s = np.asarray(sigma, dtype=float)
+        envs = np.arange(len(self._items))[rows]
+        if s.ndim < 1 or s.shape[0] != len(envs):
+            raise ValueError(f"sigma must have a leading env axis of {len(envs)}, got {s.shape}")
+        if not np.all(np.isfinite(s)):
+            raise ValueError("sigma must be finite (got NaN or inf)")
+        if self._mode == "shared":
+            return self._items[0].evaluate(s)
+        if self._mode == "loop":
+            parts = [self._items[b].evaluate(s[i]) for i, b in enumerate(envs)]
+            return BaselineState(*(np.stack([getattr(p, f) for p in parts]) for f in _FIELDS))
+        lead = (len(envs),) + (1,) * (s.ndim - 1)
+        cs = self._cs[rows].reshape(lead + (-1,))
+        dv = self._dv[rows].reshape(lead + self._dv.shape[1:])
+        v0 = self._v0[rows].reshape(lead + (2,))
+        g, g1, g2, g3 = _ramp_terms(s[..., None] - cs, self._w[rows].reshape(lead + (-1,)))
+        x0 = self._p0[rows].reshape(lead + (2,)) + (s - self._s0[rows].reshape(lead))[..., None] * (
+            v0
+        ) + np.einsum("...c,...cd->...d", g, dv)
+        x1 = v0 + np.einsum("...c,...cd->...d", g1, dv)
+        x2 = np.einsum("...c,...cd->...d", g2, dv)
+        x3 = np.einsum("...c,...cd->...d", g3, dv)
+        theta = self._theta[rows]
+
+        def heading():
+            seg = np.sum(s[..., None] >= cs, axis=-1)
+            ref = np.take_along_axis(theta, seg.reshape(len(envs), -1), axis=1).reshape(s.shape)
+            raw = np.arctan2(x1[..., 1], x1[..., 0])
+            return ref + np.angle(np.exp(1j * (raw - ref)))
+
+        return baseline_state(s, x0, x1, x2, x3, heading)
+
+
+_FIELDS = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")

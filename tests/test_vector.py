@@ -1,0 +1,219 @@
+"""The batch-native core: a batch equals its singles, determinism, bad input, vector APIs."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import nmm_envs
+from nmm_envs.envs.coop_transport import CoopTransportEnv
+from nmm_envs.envs.vector import BatchTransportEnv
+from nmm_envs.task.procedural import ProceduralConfig, procedural
+from nmm_envs.task.transport import FAILURES, PER_AGENT_METRICS, SHARED_METRICS, TransportTask
+
+pytestmark = pytest.mark.filterwarnings("ignore:initial state adjusted")
+
+CASES = {
+    "example_a": dict(scenario="example_a"),
+    "example_b": dict(scenario="example_b"),
+    "procedural": dict(procedural=True, procedural_config=ProceduralConfig(n_robots=3)),
+}
+
+
+def _run_singles(kwargs, seeds, actions, backend="ideal"):
+    """Single envs stepped with the batch's actions, reset (unseeded) when they finish."""
+    out = []
+    for b, seed in enumerate(seeds):
+        env = CoopTransportEnv(backend=backend, action_format="flat", **kwargs)
+        obs, _ = env.reset(seed=seed)
+        rows = [np.stack([obs[a] for a in env.possible_agents])]
+        steps = []
+        for act in actions[:, b]:
+            o, r, te, tr, info = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
+            a0 = env.possible_agents[0]
+            final = np.stack([o[a] for a in env.possible_agents])
+            rec = dict(final=final, reward=np.array([r[a] for a in env.possible_agents]),
+                       term=te[a0], trunc=tr[a0], info=info)
+            if te[a0] or tr[a0]:
+                o, _ = env.reset()
+                rec["summary"] = info[a0]["episode"]
+            rec["obs"] = np.stack([o[a] for a in env.possible_agents])
+            steps.append(rec)
+        out.append((rows[0], steps))
+        env.close()
+    return out
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_batch_equals_singles_across_auto_resets(case):
+    kwargs = dict(CASES[case], init_noise=0.02, max_cycles=70)
+    B, seed, T = 8, 11, 300
+    batch = BatchTransportEnv(num_envs=B, backend="ideal", **kwargs)
+    obs0, _ = batch.reset(seed=seed)
+    n = batch.n_agents
+    actions = np.random.default_rng(5).uniform(-1.3, 1.3, (T, B, n, 4))
+    singles = _run_singles(kwargs, [seed + b for b in range(B)], actions)
+    tol = dict(rtol=0, atol=1e-12)
+    for b, (first, _) in enumerate(singles):
+        np.testing.assert_allclose(obs0[b], first, **tol)
+    resets = 0
+    for k in range(T):
+        obs, rew, term, trunc, info = batch.step(actions[k])
+        for b, (_, steps) in enumerate(singles):
+            rec = steps[k]
+            assert term[b] == rec["term"] and trunc[b] == rec["trunc"], (k, b)
+            np.testing.assert_allclose(rew[b], rec["reward"], **tol)
+            np.testing.assert_allclose(obs[b], rec["obs"], **tol)
+            a0 = batch.agents[0]
+            for key in PER_AGENT_METRICS:
+                if key == "saturation":
+                    continue
+                want = [rec["info"][a][key] for a in batch.agents]
+                np.testing.assert_allclose(info[key][b], want, **tol, err_msg=key)
+            for key in SHARED_METRICS:
+                if key in rec["info"][a0]:
+                    np.testing.assert_allclose(info[key][b], rec["info"][a0][key], **tol)
+            assert FAILURES[info["failure"][b]] == rec["info"][a0]["failure"]
+            if "summary" in rec:
+                resets += 1
+                assert info["_final_obs"][b] and info["_episode_summary"][b]
+                np.testing.assert_allclose(info["final_obs"][b], rec["final"], **tol)
+                for key, value in rec["summary"].items():
+                    got = info["episode_summary"][key][b]
+                    if key == "failure":
+                        assert FAILURES[int(got)] == value
+                    else:
+                        np.testing.assert_allclose(got, float(value), **tol, err_msg=key)
+    assert resets >= B * 4  # every env crossed several auto-reset boundaries
+    batch.close()
+
+
+def test_bitwise_determinism_and_seed_sensitivity():
+    def roll(seed):
+        env = nmm_envs.make_env("procedural", num_envs=6, init_noise=0.02, max_cycles=30)
+        obs, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(0)
+        traj = [obs]
+        for _ in range(60):
+            obs, rew, *_ = env.step(rng.uniform(-1, 1, (6, env.n_agents, 4)))
+            traj += [obs, rew]
+        return traj
+
+    a, b, c = roll(3), roll(3), roll(4)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_procedural_batch_holds_a_different_instance_per_env():
+    env = nmm_envs.make_env("procedural", num_envs=4)
+    env.reset(seed=0)
+    names = {sc.baseline.vertices.tobytes() for sc in env.scenarios}
+    assert len(names) == 4
+    assert env.core.task.baselines.mode == "stacked"
+
+
+def test_bad_input_names_the_env_index_and_agent():
+    env = BatchTransportEnv(num_envs=4)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((4, 3, 4)))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(4, 3, 4\)"):
+        env.step(np.zeros((4, 4)))
+    bad = np.zeros((4, 3, 4))
+    bad[2, 1, 3] = np.nan
+    with pytest.raises(ValueError, match="env 2, agent 'nmm_1'"):
+        env.step(bad)
+    bad[2, 1, 3] = np.inf
+    with pytest.raises(ValueError, match="env 2, agent 'nmm_1'"):
+        env.step(bad)
+    for junk in (np.full((4, 3, 4), "a"), np.zeros((4, 3, 4), dtype=bool),
+                 np.zeros((4, 3, 4), dtype=complex), np.zeros((4, 3, 4), dtype=object)):
+        with pytest.raises(TypeError, match="actions"):
+            env.step(junk)
+    with pytest.raises(ValueError, match="nmm_2"):
+        env.step({"nmm_0": np.zeros((4, 4)), "nmm_1": np.zeros((4, 4))})
+    with pytest.raises(ValueError, match=r"actions\['nmm_0'\] must have shape \(4, 4\)"):
+        env.step({a: np.zeros((3, 4)) for a in env.agents})
+    obs, *_ = env.step({a: np.zeros((4, 4)) for a in env.agents})  # the dict form works
+    assert obs.shape == (4, 3, env.observation_layout.size)
+    with pytest.raises(ValueError, match="num_envs"):
+        BatchTransportEnv(num_envs=0)
+    with pytest.raises(TypeError, match="num_envs"):
+        BatchTransportEnv(num_envs=2.5)
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=-1)
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.zeros((4, 3, 4)))
+
+
+def test_mixed_team_sizes_in_one_batch_are_refused():
+    with pytest.raises(ValueError, match="env 1.*3 robots, the batch has 2"):
+        TransportTask([procedural(7, n_robots=2), procedural(0, n_robots=3)])
+
+
+@pytest.mark.parametrize("env_id", [i for i in gymnasium.registry if i.startswith("nmm_envs/C")])
+def test_make_vec_vector_entry_point_for_every_central_id(env_id):
+    env = gymnasium.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point",
+                             backend="ideal", max_cycles=5)
+    assert isinstance(env, gymnasium.vector.VectorEnv)
+    assert env.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.float32
+    for _ in range(5):
+        obs, rew, term, trunc, info = env.step(env.action_space.sample())
+        assert rew.shape == (3,) and np.isfinite(obs).all()
+    assert trunc.all() and info["_final_obs"].all()
+    assert info["final_obs"].shape == obs.shape
+    env.close()
+
+
+def test_neighbour_slots_make_the_observation_team_size_agnostic():
+    sizes = set()
+    for n in (2, 3, 5):
+        env = nmm_envs.make_env("procedural", num_envs=2, neighbour_slots=4,
+                                procedural_config=ProceduralConfig(n_robots=n, graphs="ring"))
+        obs, _ = env.reset(seed=n)
+        sizes.add(obs.shape[-1])
+        nb = env.observation_layout.unpack(obs)["neighbours"]  # (B, n, 4, 11)
+        adj = env.core.task.adjacency
+        np.testing.assert_array_equal(nb[..., 0].sum(axis=-1), adj.sum(axis=-1))
+        live = nb[..., 0] > 0
+        dist = np.where(live, np.hypot(nb[..., 1], nb[..., 2]), 1e9)
+        assert np.all(np.diff(dist, axis=-1)[live[..., 1:]] >= 0)  # nearest first
+    assert len(sizes) == 1
+
+
+def test_sb3_ppo_trains_through_the_agent_slot_vec_env():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from baselines.sb3_env import make_shared_vec_env
+
+    venv = make_shared_vec_env(16, scenario="example_a", backend="ideal", max_cycles=40)
+    assert venv.num_envs == 48
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=3 * 48 * 32)
+    assert model.num_timesteps >= 3 * 48 * 32
+    ep = model.ep_info_buffer
+    assert len(ep) >= 48 and all(np.isfinite(e["r"]) for e in ep)
+    venv.close()
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_pybullet_batch_equals_singles(workers):
+    B, T = 3, 15
+    batch = BatchTransportEnv(num_envs=B, scenario="example_a", backend="pybullet",
+                              workers=workers, init_noise=0.02, max_cycles=10)
+    obs, _ = batch.reset(seed=2)
+    actions = np.random.default_rng(1).uniform(-1, 1, (T, B, 3, 4))
+    singles = _run_singles(dict(scenario="example_a", init_noise=0.02, max_cycles=10),
+                           [2 + b for b in range(B)], actions, backend="pybullet")
+    for k in range(T):
+        obs, rew, term, trunc, info = batch.step(actions[k])
+        for b, (_, steps) in enumerate(singles):
+            np.testing.assert_allclose(obs[b], steps[k]["obs"], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(rew[b], steps[k]["reward"], rtol=0, atol=1e-12)
+            assert trunc[b] == steps[k]["trunc"]
+    batch.close()
