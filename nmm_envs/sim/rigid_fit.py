@@ -46,7 +46,7 @@ def fit_rigid_2d(local: np.ndarray, world: np.ndarray) -> np.ndarray:
 
 
 def transform_points(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """World coordinates (..., n, 2) of body-frame points ``local`` (..., n, 2), ``pose`` (..., 3)."""
+    """World coordinates (..., n, 2) of body-frame points ``local`` (..., n, 2) at ``pose``."""
     pose = np.asarray(pose, dtype=float)
     local = np.asarray(local, dtype=float)
     c, s = np.cos(pose[..., 2:3]), np.sin(pose[..., 2:3])  # (..., 1)
