@@ -2,7 +2,9 @@
 
 Names:
 
-* ``"zero"``, ``"random"``, ``"consensus"``: :mod:`policies.base` and :mod:`policies.consensus`;
+* ``"zero"``, ``"random"``: :mod:`policies.base`;
+* ``"consensus"`` (DESIGN.md's law, absolute velocity damping) and ``"consensus_ff"`` (the
+  same with the reference velocity fed forward): :mod:`policies.consensus`;
 * ``"dmpc"``: :class:`policies.dmpc.DistributedMPC` (the GPNN-based distributed MPC);
 * ``"sb3:PATH"``: a saved stable-baselines3 model (a ``.zip``, or a training output folder
   holding ``model.zip``), loaded through
@@ -44,6 +46,7 @@ REFERENCE_POLICIES = {
     "zero": ("policies.base", "ZeroPolicy"),
     "random": ("policies.base", "RandomPolicy"),
     "consensus": ("policies.consensus", "ConsensusPolicy"),
+    "consensus_ff": ("policies.consensus", "FeedforwardConsensusPolicy"),
     "dmpc": ("policies.dmpc", "DistributedMPC"),
 }
 """Reference policy name -> (module, class), imported on first use."""

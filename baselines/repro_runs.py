@@ -18,15 +18,19 @@ from nmm_envs.envs.coop_transport import CoopTransportEnv
 
 __all__ = ["Trace", "make_policy", "run_episode", "CONTROLLERS"]
 
-CONTROLLERS = ("dmpc", "consensus")
+CONTROLLERS = ("dmpc", "consensus", "consensus_ff")
 
 
 def make_policy(name: str, env):
-    """A reference policy for ``env`` by name (``"dmpc"`` or ``"consensus"``)."""
+    """A reference policy for ``env`` by name (one of :data:`CONTROLLERS`), default gains."""
     if name == "consensus":
         from policies.consensus import ConsensusPolicy
 
         return ConsensusPolicy.from_env(env)
+    if name == "consensus_ff":
+        from policies.consensus import FeedforwardConsensusPolicy
+
+        return FeedforwardConsensusPolicy.from_env(env)
     if name == "dmpc":
         from policies.dmpc import DistributedMPC
 
