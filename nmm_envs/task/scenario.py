@@ -288,9 +288,19 @@ _S3 = math.sqrt(3.0)
 def example_a(**overrides) -> Scenario:
     """Paper Example A: no obstacles, 3 NMMs, T = 0.1 s, 100 s, disturbance at 50-55 s.
 
+    The paper gives Example A's reference "first", as a function of time: by default every
+    path parameter is the time, ``sigma = t`` (``v_s = 1``/s from ``sigma = 0``), and eq. 27's
+    correction is off (``path_law=PathLawSpec(gamma=0.0)``), so the nodes never wait for their
+    robots. Pass ``path_law=PathLawSpec()`` (or any gains) to run eq. 27 here too.
+
     Base offset 2 is DESIGN.md's ``[-1/sqrt3 - 0.6, 0]`` (the OCR's value puts the base 1.8 m
     from its EE). The requested start of base 2 is 1.28 m from its EE, beyond the arm's reach:
     the world moves it to the nearest reachable point and says so.
+
+    Parameters
+    ----------
+    **overrides
+        Any :class:`Scenario` field, replacing the default above.
     """
     kwargs = dict(
         name="example_a",
@@ -306,6 +316,7 @@ def example_a(**overrides) -> Scenario:
         sigma_end=100.0,
         graph="full",
         disturbance=Disturbance([0.5, 0.2], omega=1.0, t_start=50.0, t_end=55.0),
+        path_law=PathLawSpec(gamma=0.0),  # the given time reference: sigma = t
     )
     kwargs.update(overrides)
     return Scenario(**kwargs)
