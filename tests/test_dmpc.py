@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from nmm_envs.envs.coop_transport import CoopTransportEnv
-from nmm_envs.task.scenario import example_a
+from nmm_envs.task.scenario import PathLawSpec, example_a
 from nmm_envs.task.virtual_structure import PathParameterUpdate
 from policies.dmpc import DistributedMPC
 from policies.gpnn import GPNNSolver, kkt_residual
@@ -45,6 +45,9 @@ def _ring5():
         ee_init=[[0.8, 0.1], [0.4, 0.7], [-0.3, 0.5], [-0.3, -0.3], [0.4, -0.5]],
         base_init=[[1.3, 0.1], [0.65, 1.15], [-0.75, 0.8], [-0.75, -0.6], [0.65, -0.95]],
         graph="ring",
+        # eq. 27 on (Example A runs sigma = t by default): the neighbours' messages then carry
+        # sigma predictions that depend on their errors
+        path_law=PathLawSpec(),
     )
 
 

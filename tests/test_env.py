@@ -159,7 +159,7 @@ def test_base_formation_shrinks_near_obstacles_and_restores():
     env = CoopTransportEnv("example_b", backend="ideal")
     obs, _ = env.reset(seed=0)
     scales = []
-    for _ in range(400):
+    for _ in range(750):  # past the obstacles (sigma ~13-20) at v_s = 1/3: ~65 s
         obs, _, term, trunc, info = env.step(pd_actions(env, obs))
         scales.append(info["nmm_0"]["formation_scale"])
     scales = np.array(scales)

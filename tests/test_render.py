@@ -143,7 +143,8 @@ def test_topdown_obstacle_pixels():
         frame = r.render(state)
         for ob in sc.obstacles:
             row, col = np.round(r.world_to_pixel(ob.center)).astype(int)
-            np.testing.assert_allclose(frame[row, col], colour, atol=2)
+            patch = frame[row - 2 : row + 3, col - 2 : col + 3].reshape(-1, 3)  # a grid line
+            np.testing.assert_allclose(np.median(patch, axis=0), colour, atol=2)  # may cross
         row, col = np.round(r.world_to_pixel([3.6, 0.4])).astype(int)  # between them: free
         assert np.abs(frame[row, col] - colour).max() > 50
     # a following view that is centred on the obstacle also shows it

@@ -335,11 +335,34 @@ EXAMPLE_B_OBSTACLES = (
 )
 
 
+EXAMPLE_B_V_S = 1.0 / 3.0
+"""Example B's nominal path-parameter rate, 1/s (see :func:`example_b`)."""
+EXAMPLE_B_SIGMA_END = 50.0
+"""Where Example B's path ends: the slowest node (sigma 0) gets there at 150 s nominal."""
+
+
 def example_b(**overrides) -> Scenario:
-    """Paper Example B: two rectangular obstacles, path switch at sigma 30-40, 150 s."""
+    """Paper Example B: two rectangular obstacles, path switch at sigma 30-40, 150 s.
+
+    Sigma rate: the paper's Fig. 9 shows the EE errors of the path switch (the baseline's
+    corners at sigma 30 and 40) at 85-115 s, so its sigma does not advance at 1/s. Here
+    ``v_s = 1/3`` per s: from the EE nodes' mean initial sigma 2 (initial values 4, 2, 0) the
+    nominal sigma ``2 + t/3`` reaches 30 at 84 s and 40 at 114 s. The path ends at
+    ``sigma_end = 50`` (x = 10.2 m), which the slowest node (sigma 0) reaches at the nominal
+    ``duration`` of 150 s; episodes run 10% longer (``max_cycles``). The baseline moves at
+    0.2 m per unit sigma, i.e. 0.067 m/s; the initial velocities [0.2, 0] m/s are the paper's.
+    The obstacles span sigma ~13-20 (t ~ 35-55 s). Eq. 27 runs with the default
+    :class:`PathLawSpec` gains (ours: the paper gives neither gamma nor Z).
+
+    Parameters
+    ----------
+    **overrides
+        Any :class:`Scenario` field, replacing the default above (a different ``v_s`` moves
+        the switch in time; ``sigma_end`` needs a matching ``baseline``).
+    """
     kwargs = dict(
         name="example_b",
-        baseline=example_b_baseline(sigma_end=150.0),
+        baseline=example_b_baseline(sigma_end=EXAMPLE_B_SIGMA_END),
         ee_offsets=[[0.29, 0.5], [-0.28, 0.0], [0.29, -0.7]],
         base_offsets=[[0.29, 1.2], [0.32, 0.3], [0.29, -0.6]],
         ee_init=[[1.29, 0.8], [-0.02, 0.2], [0.49, -0.45]],
@@ -350,7 +373,8 @@ def example_b(**overrides) -> Scenario:
         sigma_ee_init=[4.0, 2.0, 0.0],
         sigma_base_init=[0.52, 1.2, 0.5],
         duration=150.0,
-        sigma_end=150.0,
+        sigma_end=EXAMPLE_B_SIGMA_END,
+        v_s=EXAMPLE_B_V_S,
         obstacles=EXAMPLE_B_OBSTACLES,
         graph="full",
         transform=TransformSpec(a=1.0, b=0.1, L=10, detection_range=1.0),
