@@ -222,6 +222,58 @@ def test_grasp_breaks_when_the_robots_pull_apart(team_config, team_init):
                 break
         assert not s.grasp_intact
         assert np.all(s.internal_force == 0.0)
+        # the force that broke it is reported (read at the substep it happened), not the zero
+        # force of the released grasps at the period's end
+        assert s.peak_grasp_force.max() >= cfg.grasp_force_limit
+        assert np.all(np.linalg.norm(s.grasp_force, axis=1) == 0.0)
+        s = world.step(outward, outward)  # the next period: nothing is held any more
+        assert np.all(s.peak_grasp_force == 0.0)
+
+
+def test_peak_grasp_force_bounds_the_last_substeps_force(team_config, team_init):
+    with PyBulletWorld(team_config, team_init) as world:
+        s = world.state()
+        np.testing.assert_allclose(s.peak_grasp_force, np.linalg.norm(s.grasp_force, axis=1))
+        above = []
+        for k in range(10):
+            gap = 0.8 if k % 2 else -0.8  # a shaking team: the force varies within periods
+            s = world.step(np.array([[gap, 0.0], [-gap, 0.0], [0.0, gap]]), np.zeros((3, 2)))
+            last = np.linalg.norm(s.grasp_force, axis=1)
+            assert s.grasp_intact and np.all(s.peak_grasp_force >= last - 1e-9)
+            above.append((s.peak_grasp_force - last).max())
+        assert max(above) > 0.1  # N: it is a peak over the substeps, not the last sample
+
+
+def test_a_collision_shorter_than_a_control_period_is_counted(team_config, team_init):
+    """An obstacle is put onto robot 0's chassis for 3 of the period's substeps, then removed."""
+    far = [20.0, 20.0, 0.1]
+    box = BoxObstacle(center=far[:2], half_extents=[0.1, 0.1], height=0.2)
+    cfg = WorldConfig(obj=team_config.obj, obstacles=(box,))
+    with PyBulletWorld(cfg, team_init) as world:
+        c, robot, obstacle = world.client, world._robots[0], world._obstacles[0]
+        chassis = c.getBasePositionAndOrientation(robot)[0]
+        step, calls = world._pb_step, []
+
+        def step_with_a_visitor():
+            k = len(calls)
+            if k == 5:  # onto the chassis (below the arm plane)
+                c.resetBasePositionAndOrientation(obstacle, [chassis[0], chassis[1], 0.1],
+                                                  [0, 0, 0, 1])
+            elif k == 8:
+                c.resetBasePositionAndOrientation(obstacle, far, [0, 0, 0, 1])
+            calls.append(k)
+            step()
+
+        world._pb_step = step_with_a_visitor
+        s = world.step(np.zeros((3, 2)), np.zeros((3, 2)))
+        assert len(calls) == cfg.substeps > 8
+        # at the period's end nothing touches: a once-per-period read-out would miss it
+        assert c.getContactPoints(bodyA=robot, bodyB=obstacle) == ()
+        assert s.contacts.base_obstacle[0] and not s.contacts.base_obstacle[1:].any()
+        assert not s.contacts.arm_obstacle.any() and not s.contacts.object_obstacle
+        assert 1 <= s.contacts.substeps <= 4 < cfg.substeps
+        s = world.step(np.zeros((3, 2)), np.zeros((3, 2)))
+        assert not s.contacts.any and s.contacts.substeps == 0
 
 
 def test_internal_force_grows_with_disagreement(team_config, team_init):
@@ -260,6 +312,7 @@ def test_base_contact_with_obstacle_is_reported(team_config, team_init):
                 break
         assert s.contacts.base_obstacle[0]
         assert not s.contacts.base_obstacle[1:].any()
+        assert 1 <= s.contacts.substeps <= cfg.substeps
 
 
 def test_start_out_of_reach_is_moved_and_reported(team_config):

@@ -15,6 +15,12 @@ The object is held by ``JOINT_POINT2POINT`` constraints at the grasp points, wit
 starting exactly on them (see :func:`~nmm_envs.sim.world.place_team`). When a grasp's
 constraint force exceeds ``config.grasp_force_limit`` every grasp is released, the object
 falls, and ``grasp_intact`` turns False for good.
+
+Sampling: contacts and grasp forces are read at every physics substep, not once per control
+period. ``TeamState.contacts`` flags a contact that happened at any substep of the period and
+counts those substeps (:mod:`nmm_envs.sim.pybullet_contacts`); ``TeamState.peak_grasp_force``
+is each robot's largest grasp-force norm over the period's substeps (a grasp that broke reports
+the force that broke it, above the limit), while ``grasp_force`` is the last substep's.
 """
 
 from __future__ import annotations
@@ -30,9 +36,10 @@ from pybullet_utils import bullet_client
 
 from .config import TeamInit, WorldConfig
 from .fast_decoupling import TwoLinkDecoupler
+from .pybullet_contacts import ContactAccumulator
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d
 from .robot import ROBOT_COLORS, robot_urdf
-from .state import Contacts, TeamState
+from .state import TeamState
 from .world import World, place_team
 
 __all__ = ["PyBulletWorld"]
@@ -152,7 +159,12 @@ class PyBulletWorld(World):
         self._build_obstacles()
         self._clip_count = np.zeros(n)
         self._singular = np.zeros(n, dtype=bool)
-        self._contacts = self._read_contacts()
+        self._contact_acc = ContactAccumulator(
+            n, self._ground, self._robots, self._obstacles, self._object, self._arm_links
+        )
+        self._contact_acc.add(c.getContactPoints())  # the start pose's contacts
+        self._contacts = self._contact_acc.result()
+        self._peak_grasp = np.linalg.norm(self._grasp_force, axis=1)
 
     def _build_object(self) -> None:
         c, cfg, rp, pl = self._client, self.config, self.config.robot, self.placement
@@ -236,6 +248,7 @@ class PyBulletWorld(World):
         self._pb_step = functools.partial(pb.stepSimulation, physicsClientId=cid)
         self._pb_constraint_state = functools.partial(pb.getConstraintState, physicsClientId=cid)
         self._pb_apply_force = functools.partial(pb.applyExternalForce, physicsClientId=cid)
+        self._pb_contacts = functools.partial(pb.getContactPoints, physicsClientId=cid)
 
     def _joint_state(self):
         """Axle positions (n,2), headings (n,), arm angles (n,k), theta_dot (n,m)."""
@@ -281,6 +294,10 @@ class PyBulletWorld(World):
         ub = [tuple(row) for row in u_null.tolist()]
         fe = self._ee_forces(mode, u_task)  # constant over the period unless measured
         fe_rows = None if fe is None else fe.tolist()
+        contacts = self._contact_acc
+        contacts.reset()
+        peak2 = [0.0] * n  # largest squared grasp-force norm per robot over the substeps
+        get_contacts = self._pb_contacts
         for sub in range(cfg.substeps):
             if mode == "measured" and sub:
                 fe = self._ee_forces(mode, u_task)
@@ -335,11 +352,13 @@ class PyBulletWorld(World):
                         self._object, -1, [f[0], f[1], 0.0], com, pybullet.WORLD_FRAME
                     )
             self._pb_step()
+            contacts.add(get_contacts())
             if self._constraints:
-                self._update_grasp()
+                self._update_grasp(peak2)
         self._clip_count = clip_count / cfg.substeps
         self._singular = singular
-        self._contacts = self._read_contacts()
+        self._contacts = contacts.result()
+        self._peak_grasp = np.sqrt(peak2)
 
     def _gravity_in_plane(self, heading: np.ndarray) -> np.ndarray:
         """Gravity's component in each base's plane, world axes (n, 2), m/s^2."""
@@ -351,7 +370,9 @@ class PyBulletWorld(World):
             out[i] = (c * gx - s * gy, s * gx + c * gy)
         return out
 
-    def _update_grasp(self) -> None:
+    def _update_grasp(self, peak2: list) -> None:
+        """Read the grasp forces after a substep, raise ``peak2`` (n squared norms, N^2) to
+        them, and release every grasp if one exceeds the limit."""
         limit2 = self.config.grasp_force_limit**2
         broken = False
         for i, cid in enumerate(self._constraints):
@@ -359,38 +380,16 @@ class PyBulletWorld(World):
             # the object pushes back on the EE with the opposite force
             fx, fy, fz = self._pb_constraint_state(cid)[:3]
             self._grasp_force[i] = (-fx, -fy, -fz)
-            broken |= fx * fx + fy * fy + fz * fz > limit2
+            f2 = fx * fx + fy * fy + fz * fz
+            if f2 > peak2[i]:
+                peak2[i] = f2
+            broken |= f2 > limit2
         if broken:
             for cid in self._constraints:
                 self._client.removeConstraint(cid)
             self._constraints = []
             self._grasp_intact = False
             self._grasp_force = np.zeros_like(self._grasp_force)
-
-    def _read_contacts(self) -> Contacts:
-        """Contacts at the end of the control period (sampled once per period)."""
-        c = self._client
-        n = self.n_robots
-        obstacles = set(self._obstacles)
-        robots = {b: i for i, b in enumerate(self._robots)}
-        base_obstacle = np.zeros(n, dtype=bool)
-        base_base = np.zeros(n, dtype=bool)
-        arm_obstacle = np.zeros(n, dtype=bool)
-        for i, body in enumerate(self._robots):
-            for pt in c.getContactPoints(bodyA=body):
-                other, link = pt[2], pt[3]
-                is_arm = link in self._arm_links
-                if other in obstacles:
-                    if is_arm:
-                        arm_obstacle[i] = True
-                    else:
-                        base_obstacle[i] = True
-                elif other in robots and not is_arm and pt[4] not in self._arm_links:
-                    base_base[i] = True
-        object_obstacle = self._object is not None and any(
-            pt[2] in obstacles for pt in c.getContactPoints(bodyA=self._object)
-        )
-        return Contacts(base_obstacle, base_base, arm_obstacle, object_obstacle)
 
     # -- read-out -------------------------------------------------------------------------
     def state(self) -> TeamState:
@@ -460,6 +459,7 @@ class PyBulletWorld(World):
             contacts=self._contacts,
             torque_clipped=self._clip_count,
             singular=self._singular,
+            peak_grasp_force=self._peak_grasp,
         )
 
     @property
@@ -485,11 +485,3 @@ class PyBulletWorld(World):
         except Exception:
             pass
 
-
-def _merge(a: Contacts, b: Contacts) -> Contacts:
-    return Contacts(
-        a.base_obstacle | b.base_obstacle,
-        a.base_base | b.base_base,
-        a.arm_obstacle | b.arm_obstacle,
-        a.object_obstacle or b.object_obstacle,
-    )
