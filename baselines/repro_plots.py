@@ -9,8 +9,8 @@ from nmm_envs.sim.robot import ROBOT_COLORS
 
 __all__ = ["trajectory_figure", "error_figure", "neighbour_figure", "sync_figure", "input_figure"]
 
-STYLE = {"dmpc": "-", "consensus": ":"}
-LABEL = {"dmpc": "DNMM", "consensus": "CNMM"}
+STYLE = {"dmpc": "-", "consensus": ":", "consensus_ff": "--"}
+LABEL = {"dmpc": "DNMM", "consensus": "CNMM", "consensus_ff": "CNMM-ff"}
 
 
 def _plt():

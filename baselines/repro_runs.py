@@ -21,20 +21,23 @@ __all__ = ["Trace", "make_policy", "run_episode", "CONTROLLERS"]
 CONTROLLERS = ("dmpc", "consensus", "consensus_ff")
 
 
-def make_policy(name: str, env):
-    """A reference policy for ``env`` by name (one of :data:`CONTROLLERS`), default gains."""
+def make_policy(name: str, env, **kwargs):
+    """A reference policy for ``env`` by name (one of :data:`CONTROLLERS`).
+
+    ``kwargs`` go to the policy's constructor (default: the documented default gains).
+    """
     if name == "consensus":
         from policies.consensus import ConsensusPolicy
 
-        return ConsensusPolicy.from_env(env)
+        return ConsensusPolicy.from_env(env, **kwargs)
     if name == "consensus_ff":
         from policies.consensus import FeedforwardConsensusPolicy
 
-        return FeedforwardConsensusPolicy.from_env(env)
+        return FeedforwardConsensusPolicy.from_env(env, **kwargs)
     if name == "dmpc":
         from policies.dmpc import DistributedMPC
 
-        return DistributedMPC.from_env(env)
+        return DistributedMPC.from_env(env, **kwargs)
     raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
 
 
@@ -134,6 +137,8 @@ def run_episode(
     video=None,
     video_every: int = 5,
     progress: bool = True,
+    overrides: dict | None = None,
+    policy_kwargs: dict | None = None,
 ) -> Trace:
     """Run one closed-loop episode and record it.
 
@@ -142,26 +147,36 @@ def run_episode(
     scenario : str
         ``"example_a"`` or ``"example_b"``.
     controller : str
-        ``"dmpc"`` or ``"consensus"``.
+        One of :data:`CONTROLLERS`.
     backend : str
         ``"ideal"`` or ``"pybullet"``.
     duration : float, optional
         Simulated seconds (default: the scenario's, plus the env's 10% margin).
     video : VideoRecorder, optional
         Receives a PyBullet camera frame every ``video_every`` steps.
+    progress : bool
+        Show a tqdm bar of the episode's steps.
+    overrides : dict, optional
+        Scenario fields replacing the defaults (``example_b(**overrides)``, e.g. ``path_law``).
+    policy_kwargs : dict, optional
+        Controller constructor arguments (e.g. ``{"W": 1.0}`` for DMPC).
     """
+    from nmm_envs.envs.coop_transport import SCENARIOS
+
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}")
     max_cycles = None if duration is None else max(1, int(round(duration / 0.1)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # start-pose adjustments are reported in the trace
         env = CoopTransportEnv(
-            scenario,
+            SCENARIOS[scenario](**(overrides or {})),
             backend=backend,
             action_format="flat",
             max_cycles=max_cycles,
             render_mode="rgb_array" if video is not None else None,
         )
         obs, infos = env.reset(seed=0)
-    policy = make_policy(controller, env)
+    policy = make_policy(controller, env, **(policy_kwargs or {}))
     policy.reset(seed=0)
     trace = Trace(controller, scenario, backend, env.scenario.adjacency)
     trace.summary["placement"] = infos["nmm_0"]["placement"]

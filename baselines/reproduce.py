@@ -1,15 +1,18 @@
 """Reproduce the paper's comparison: GPNN-DMPC vs consensus on Example A, DMPC on Example B.
 
     python -m baselines.reproduce [--backends ideal pybullet] [--out outputs/reproduction]
-                                  [--duration SECONDS] [--no-video]
+                                  [--duration SECONDS] [--no-video] [--no-sensitivity]
 
-Runs DMPC and consensus on ``ExampleA-v0`` and DMPC on ``ExampleB-v0`` on each backend, writes
-the figures that correspond to the paper's (trajectories, Figs. 1, 8; tracking and velocity
-errors, Figs. 2-3, 9-10; neighbour errors on the graph, Figs. 4-5, 12-13; path-parameter
-synchronisation, Fig. 11; inputs with the +-1 bounds, Fig. 6), an MP4 of the PyBullet
-Example B run, a Markdown table of the metrics, and the paper's claims (DESIGN.md,
-"Reproduction targets") checked one by one as held / not held with the measured figures.
-Neither controller is tuned to make a claim hold.
+Runs DMPC, the paper's consensus law (``consensus``) and its feedforward variant
+(``consensus_ff``, a stronger baseline) on ``ExampleA-v0`` and DMPC on ``ExampleB-v0`` on each
+backend, writes the figures that correspond to the paper's (trajectories, Figs. 1, 8; tracking
+and velocity errors, Figs. 2-3, 9-10; neighbour errors on the graph, Figs. 4-5, 12-13;
+path-parameter synchronisation, Fig. 11; inputs with the +-1 bounds, Fig. 6), an MP4 of the
+PyBullet Example B run, a Markdown table of the metrics, the paper's claims (DESIGN.md,
+"Reproduction targets") checked one by one as held / not held with the measured figures, and
+the sensitivity of the synchronisation claim B3 to the gains the paper omits
+(:mod:`baselines.repro_sensitivity`). No controller is tuned to make a claim hold; the claims
+about "consensus" are judged on the paper's law.
 """
 
 from __future__ import annotations
@@ -23,11 +26,18 @@ import numpy as np
 from nmm_envs.task.scenario import example_a, example_b
 
 from . import repro_plots as plots
-from .repro_runs import Trace, run_episode
+from .repro_runs import CONTROLLERS, Trace, run_episode
+from .repro_sensitivity import sensitivity, sensitivity_table
 
 TOL = 0.01  # m and m/s: "converged" means below 1 cm (1 cm/s)
 END_MARGIN = 5.0  # s before the path's end excluded from settling/recovery (see metrics())
 SCENARIOS = {"example_a": example_a, "example_b": example_b}
+SETTLED = (40.0, 50.0)  # s: Example A's settled window before the disturbance (A3's level)
+# B4: windows of each robot's own EE path parameter. The baseline's corners at sigma 30 and 40
+# are blended over +-3; "before" starts past the obstacles (sigma ~13-20), "after" stops short
+# of the path's end at 50 (where the references stop).
+SWITCH_WINDOWS = {"before": (20.0, 27.0), "during": (27.0, 43.0), "after": (43.0, 47.0)}
+SWITCH_MARGIN = 0.2  # B4 needs the switch's peak EE error 20% above the peaks before and after
 
 
 # -- metrics -------------------------------------------------------------------------------
@@ -48,10 +58,19 @@ def settling_time(tr: Trace, until: float | None = None) -> float:
 
 
 def recovery_time(tr: Trace, start: float, until: float) -> float:
-    """Seconds after ``start`` until the largest error is back below TOL for good (NaN: never)."""
-    err, t = _max_error(tr), tr.t
+    """Seconds after ``start`` until every error is back within TOL of its settled level.
+
+    The settled level is each robot's mean EE and base position error over :data:`SETTLED`
+    (about zero for a converging controller, the steady lag for the paper's consensus law);
+    recovered means the largest deviation from it stays below TOL until ``until`` (NaN: never).
+    """
+    t = tr.t
+    err = np.stack([tr.errors("ee")[0], tr.errors("base")[0]], axis=1)  # (T, 2, n)
+    calm = (t >= SETTLED[0]) & (t < SETTLED[1])
+    level = err[calm].mean(axis=0) if calm.any() else np.zeros(err.shape[1:])
+    dev = np.abs(err - level).max(axis=(1, 2))
     after = (t >= start) & (t < until)
-    bad = np.nonzero((err >= TOL) & after)[0]
+    bad = np.nonzero((dev >= TOL) & after)[0]
     if len(bad) == 0:
         return 0.0
     nxt = bad[-1] + 1
@@ -87,12 +106,20 @@ def metrics(tr: Trace, u_max: float) -> dict:
         "compute_ms_per_step": 1e3 * float(np.mean(tr.compute_time)),
         "duration": float(tr.t[-1]),
     }
-    if tr.scenario == "example_b":  # the path switch: corners at sigma 30 and 40, blended +-3
-        ee_max = ee_p.max(axis=1)
-        for name, lo, hi in (("before", 15.0, 27.0), ("during", 27.0, 45.0), ("after", 50.0, 60.0)):
-            window = (tr.t >= lo) & (tr.t < hi)
+    if tr.scenario == "example_a":  # A2: the error's variation once settled (15-50 s)
+        calm = (tr.t >= 15.0) & (tr.t < SETTLED[1])
+        both = np.concatenate([ee_p[calm], b_p[calm]], axis=1)
+        out["settled_error_spread"] = float(np.ptp(both, axis=0).max()) if calm.any() else np.nan
+    if tr.scenario == "example_b":  # the path switch, in windows of each robot's own sigma
+        for name, (lo, hi) in SWITCH_WINDOWS.items():
+            window = (tr.sigma_ee >= lo) & (tr.sigma_ee < hi)  # (T, n)
             out[f"max_ee_error_{name}_switch"] = (
-                float(ee_max[window].max()) if window.any() else float("nan")
+                float(ee_p[window].max()) if window.any() else float("nan")
+            )
+            out[f"time_{name}_switch"] = (
+                [float(tr.t[window.any(axis=1)][0]), float(tr.t[window.any(axis=1)][-1])]
+                if window.any()
+                else None
             )
     if tr.scenario == "example_a" and tr.t[-1] > 55.0:
         out["recovery_time_after_disturbance"] = recovery_time(tr, 55.0, end)
@@ -135,14 +162,17 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             f"settling {d['settling_time']:.1f} s, RMS EE/base error after 15 s "
             f"{100 * d['rms_ee_error_after_15s']:.2f}/{100 * d['rms_base_error_after_15s']:.2f} cm",
         )
+        spread = c.get("settled_error_spread", float("nan"))
         claim(
             "A2",
-            "consensus oscillates and settles at a non-zero error within 15 s",
+            "consensus settles at a non-zero error within 15 s (oscillation not judged)",
             [c],
             20.0,
-            c["rms_ee_error_after_15s"] >= TOL or c["rms_base_error_after_15s"] >= TOL,
+            (c["rms_ee_error_after_15s"] >= TOL or c["rms_base_error_after_15s"] >= TOL)
+            and spread < TOL,
             f"consensus RMS EE/base error after 15 s {100 * c['rms_ee_error_after_15s']:.2f}/"
-            f"{100 * c['rms_base_error_after_15s']:.2f} cm, settling {c['settling_time']:.1f} s",
+            f"{100 * c['rms_base_error_after_15s']:.2f} cm, varying by {100 * spread:.2f} cm "
+            "over 15-50 s",
         )
         rd = d.get("recovery_time_after_disturbance", float("nan"))
         rc = c.get("recovery_time_after_disturbance", float("nan"))
@@ -152,7 +182,8 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             [d, c],
             70.0,
             np.isfinite(rd) and np.isfinite(rc) and rc > rd,
-            f"recovery after 55 s: DMPC {rd:.1f} s, consensus {rc:.1f} s",
+            f"back within 1 cm of the 40-50 s level after 55 s: DMPC {rd:.1f} s, "
+            f"consensus {rc:.1f} s",
         )
         claim(
             "A4",
@@ -188,19 +219,25 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             [b],
             15.0,
             b["max_sync_error_after_10s"] < 0.05,
-            f"largest EE |sigma_i - sigma_j| after 10 s: {b['max_sync_error_after_10s']:.3f}",
+            f"largest EE |sigma_i - sigma_j| after 10 s: {b['max_sync_error_after_10s']:.3f} "
+            "(needs < 0.05; see the gamma/W sensitivity table)",
         )
         before, during, after = (
             b.get(f"max_ee_error_{w}_switch", float("nan")) for w in ("before", "during", "after")
         )
+        m = 1.0 + SWITCH_MARGIN
+        span = b.get("time_during_switch") or [float("nan")] * 2
+        (lb, hb), (ld, hd), (la, ha) = SWITCH_WINDOWS.values()
         claim(
             "B4",
             "EE tracking errors grow during the path switch and recover",
             [b],
-            60.0,
-            during > before and after < during,
-            f"max EE error before / during / after the switch (sigma 27-43 here, the paper's "
-            f"85-115 s): {100 * before:.2f} / {100 * during:.2f} / {100 * after:.2f} cm",
+            130.0,
+            during > m * before and during > m * after,
+            f"peak EE error with own sigma in {lb:g}-{hb:g} / {ld:g}-{hd:g} (the switch, "
+            f"{span[0]:.0f}-{span[1]:.0f} s; the paper's 85-115 s) / {la:g}-{ha:g}: "
+            f"{100 * before:.2f} / {100 * during:.2f} / {100 * after:.2f} cm "
+            f"(needs the switch {100 * SWITCH_MARGIN:.0f}% above both)",
         )
     return claims
 
@@ -259,7 +296,10 @@ def main(argv=None) -> int:
         "--no-video", action="store_true", help="skip the MP4 of PyBullet Example B"
     )
     parser.add_argument(
-        "--controllers", nargs="+", default=["dmpc", "consensus"], choices=["dmpc", "consensus"]
+        "--controllers", nargs="+", default=list(CONTROLLERS), choices=list(CONTROLLERS)
+    )
+    parser.add_argument(
+        "--no-sensitivity", action="store_true", help="skip the gamma/W sensitivity of B3"
     )
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -312,9 +352,16 @@ def main(argv=None) -> int:
             written.append(plots.sync_figure(runs, out / f"{tag}_sync_errors.png"))
             written.append(plots.input_figure(runs, sc.u_max, out / f"{tag}_inputs.png"))
         claims += check_claims(results, backend)
+    sens = [] if args.no_sensitivity else sensitivity(args.backends, duration=args.duration)
     table, claim_md = markdown_table(results), claims_table(claims)
+    sens_md = (
+        "\n\n## B3 sensitivity: largest EE |sigma_i - sigma_j| after 10 s (DMPC, Example B; "
+        "* = the defaults)\n\n" + sensitivity_table(sens)
+        if sens
+        else ""
+    )
     (out / "metrics.md").write_text(
-        "# Reproduction metrics\n\n" + table + "\n\n## Claims\n\n" + claim_md + "\n"
+        "# Reproduction metrics\n\n" + table + "\n\n## Claims\n\n" + claim_md + sens_md + "\n"
     )
     (out / "metrics.json").write_text(
         json.dumps(
@@ -324,6 +371,7 @@ def main(argv=None) -> int:
                     for (b, s, c), m in results.items()
                 ],
                 "claims": claims,
+                "b3_sensitivity": sens,
             },
             indent=2,
             default=float,
@@ -332,6 +380,7 @@ def main(argv=None) -> int:
     print(table)
     print()
     print(claim_md)
+    print(sens_md)
     print(f"\nwrote {len(written) + 2} files to {out}")
     return 0
 
