@@ -283,9 +283,29 @@ class Scenario:
 
 
 _S3 = math.sqrt(3.0)
+INPUT_BOUNDS = ("paper", "torque")
 
 
-def example_a(**overrides) -> Scenario:
+def _input_bounds(sc: Scenario, input_bounds: str, overrides: dict) -> Scenario:
+    """``sc`` with ``u_max`` per ``input_bounds``: the paper's (as built) or Remark 5's."""
+    if input_bounds not in INPUT_BOUNDS:
+        raise ValueError(f"unknown input_bounds {input_bounds!r}; choose one of {INPUT_BOUNDS}")
+    if input_bounds == "paper":
+        return sc
+    if "u_max" in overrides:
+        raise ValueError("input_bounds='torque' derives u_max: do not pass u_max as well")
+    import dataclasses
+
+    from ..sim.input_bounds import torque_input_bound
+
+    a, b = sc.transform.a, sc.transform.b
+    bound = torque_input_bound(
+        sc.robot, sc.ee_offsets, sc.base_offsets, (a, a * (1 - b)), sc.object_mass / sc.n_robots
+    )
+    return dataclasses.replace(sc, u_max=bound)
+
+
+def example_a(*, input_bounds: str = "paper", **overrides) -> Scenario:
     """Paper Example A: no obstacles, 3 NMMs, T = 0.1 s, 100 s, disturbance at 50-55 s.
 
     The paper gives Example A's reference "first", as a function of time: by default every
@@ -299,6 +319,12 @@ def example_a(**overrides) -> Scenario:
 
     Parameters
     ----------
+    input_bounds : {"paper", "torque"}
+        ``"paper"``: the paper's ``u in [-1, 1]`` m/s^2. ``"torque"``: Remark 5, the largest
+        box bound that keeps every joint torque within the robot's limits at rest over the
+        formation's configurations (:func:`nmm_envs.sim.input_bounds.torque_input_bound`;
+        about 8.5 m/s^2 with the default robot: the paper's bound is far from the torque
+        limits).
     **overrides
         Any :class:`Scenario` field, replacing the default above.
     """
@@ -319,7 +345,7 @@ def example_a(**overrides) -> Scenario:
         path_law=PathLawSpec(gamma=0.0),  # the given time reference: sigma = t
     )
     kwargs.update(overrides)
-    return Scenario(**kwargs)
+    return _input_bounds(Scenario(**kwargs), input_bounds, overrides)
 
 
 # Example B obstacles. Base footprint relative to the look-ahead point: x in [-0.41, 0.15],
@@ -341,7 +367,7 @@ EXAMPLE_B_SIGMA_END = 50.0
 """Where Example B's path ends: the slowest node (sigma 0) gets there at 150 s nominal."""
 
 
-def example_b(**overrides) -> Scenario:
+def example_b(*, input_bounds: str = "paper", **overrides) -> Scenario:
     """Paper Example B: two rectangular obstacles, path switch at sigma 30-40, 150 s.
 
     Sigma rate: the paper's Fig. 9 shows the EE errors of the path switch (the baseline's
@@ -356,6 +382,8 @@ def example_b(**overrides) -> Scenario:
 
     Parameters
     ----------
+    input_bounds : {"paper", "torque"}
+        As in :func:`example_a` (Remark 5's bound is about 6.7 m/s^2 here).
     **overrides
         Any :class:`Scenario` field, replacing the default above (a different ``v_s`` moves
         the switch in time; ``sigma_end`` needs a matching ``baseline``).
@@ -380,4 +408,4 @@ def example_b(**overrides) -> Scenario:
         transform=TransformSpec(a=1.0, b=0.1, L=10, detection_range=1.0),
     )
     kwargs.update(overrides)
-    return Scenario(**kwargs)
+    return _input_bounds(Scenario(**kwargs), input_bounds, overrides)
