@@ -283,14 +283,50 @@ class Scenario:
 
 
 _S3 = math.sqrt(3.0)
+INPUT_BOUNDS = ("paper", "torque")
 
 
-def example_a(**overrides) -> Scenario:
+def _input_bounds(sc: Scenario, input_bounds: str, overrides: dict) -> Scenario:
+    """``sc`` with ``u_max`` per ``input_bounds``: the paper's (as built) or Remark 5's."""
+    if input_bounds not in INPUT_BOUNDS:
+        raise ValueError(f"unknown input_bounds {input_bounds!r}; choose one of {INPUT_BOUNDS}")
+    if input_bounds == "paper":
+        return sc
+    if "u_max" in overrides:
+        raise ValueError("input_bounds='torque' derives u_max: do not pass u_max as well")
+    import dataclasses
+
+    from ..sim.input_bounds import torque_input_bound
+
+    a, b = sc.transform.a, sc.transform.b
+    bound = torque_input_bound(
+        sc.robot, sc.ee_offsets, sc.base_offsets, (a, a * (1 - b)), sc.object_mass / sc.n_robots
+    )
+    return dataclasses.replace(sc, u_max=bound)
+
+
+def example_a(*, input_bounds: str = "paper", **overrides) -> Scenario:
     """Paper Example A: no obstacles, 3 NMMs, T = 0.1 s, 100 s, disturbance at 50-55 s.
+
+    The paper gives Example A's reference "first", as a function of time: by default every
+    path parameter is the time, ``sigma = t`` (``v_s = 1``/s from ``sigma = 0``), and eq. 27's
+    correction is off (``path_law=PathLawSpec(gamma=0.0)``), so the nodes never wait for their
+    robots. Pass ``path_law=PathLawSpec()`` (or any gains) to run eq. 27 here too.
 
     Base offset 2 is DESIGN.md's ``[-1/sqrt3 - 0.6, 0]`` (the OCR's value puts the base 1.8 m
     from its EE). The requested start of base 2 is 1.28 m from its EE, beyond the arm's reach:
     the world moves it to the nearest reachable point and says so.
+
+    Parameters
+    ----------
+    input_bounds : {"paper", "torque"}
+        ``"paper"``: the paper's ``u in [-1, 1]`` m/s^2. ``"torque"``: Remark 5, the largest
+        box bound that keeps every joint torque within the robot's limits at rest over the
+        formation's configurations (:func:`nmm_envs.sim.input_bounds.torque_input_bound`;
+        about 8.5 m/s^2 with the default robot: the paper's bound is far from the torque
+        limits).
+    **overrides
+        Any :class:`Scenario` field, replacing the default above.
     """
     kwargs = dict(
         name="example_a",
@@ -306,9 +342,10 @@ def example_a(**overrides) -> Scenario:
         sigma_end=100.0,
         graph="full",
         disturbance=Disturbance([0.5, 0.2], omega=1.0, t_start=50.0, t_end=55.0),
+        path_law=PathLawSpec(gamma=0.0),  # the given time reference: sigma = t
     )
     kwargs.update(overrides)
-    return Scenario(**kwargs)
+    return _input_bounds(Scenario(**kwargs), input_bounds, overrides)
 
 
 # Example B obstacles. Base footprint relative to the look-ahead point: x in [-0.41, 0.15],
@@ -324,11 +361,36 @@ EXAMPLE_B_OBSTACLES = (
 )
 
 
-def example_b(**overrides) -> Scenario:
-    """Paper Example B: two rectangular obstacles, path switch at sigma 30-40, 150 s."""
+EXAMPLE_B_V_S = 1.0 / 3.0
+"""Example B's nominal path-parameter rate, 1/s (see :func:`example_b`)."""
+EXAMPLE_B_SIGMA_END = 50.0
+"""Where Example B's path ends: the slowest node (sigma 0) gets there at 150 s nominal."""
+
+
+def example_b(*, input_bounds: str = "paper", **overrides) -> Scenario:
+    """Paper Example B: two rectangular obstacles, path switch at sigma 30-40, 150 s.
+
+    Sigma rate: the paper's Fig. 9 shows the EE errors of the path switch (the baseline's
+    corners at sigma 30 and 40) at 85-115 s, so its sigma does not advance at 1/s. Here
+    ``v_s = 1/3`` per s: from the EE nodes' mean initial sigma 2 (initial values 4, 2, 0) the
+    nominal sigma ``2 + t/3`` reaches 30 at 84 s and 40 at 114 s. The path ends at
+    ``sigma_end = 50`` (x = 10.2 m), which the slowest node (sigma 0) reaches at the nominal
+    ``duration`` of 150 s; episodes run 10% longer (``max_cycles``). The baseline moves at
+    0.2 m per unit sigma, i.e. 0.067 m/s; the initial velocities [0.2, 0] m/s are the paper's.
+    The obstacles span sigma ~13-20 (t ~ 35-55 s). Eq. 27 runs with the default
+    :class:`PathLawSpec` gains (ours: the paper gives neither gamma nor Z).
+
+    Parameters
+    ----------
+    input_bounds : {"paper", "torque"}
+        As in :func:`example_a` (Remark 5's bound is about 6.7 m/s^2 here).
+    **overrides
+        Any :class:`Scenario` field, replacing the default above (a different ``v_s`` moves
+        the switch in time; ``sigma_end`` needs a matching ``baseline``).
+    """
     kwargs = dict(
         name="example_b",
-        baseline=example_b_baseline(sigma_end=150.0),
+        baseline=example_b_baseline(sigma_end=EXAMPLE_B_SIGMA_END),
         ee_offsets=[[0.29, 0.5], [-0.28, 0.0], [0.29, -0.7]],
         base_offsets=[[0.29, 1.2], [0.32, 0.3], [0.29, -0.6]],
         ee_init=[[1.29, 0.8], [-0.02, 0.2], [0.49, -0.45]],
@@ -339,10 +401,11 @@ def example_b(**overrides) -> Scenario:
         sigma_ee_init=[4.0, 2.0, 0.0],
         sigma_base_init=[0.52, 1.2, 0.5],
         duration=150.0,
-        sigma_end=150.0,
+        sigma_end=EXAMPLE_B_SIGMA_END,
+        v_s=EXAMPLE_B_V_S,
         obstacles=EXAMPLE_B_OBSTACLES,
         graph="full",
         transform=TransformSpec(a=1.0, b=0.1, L=10, detection_range=1.0),
     )
     kwargs.update(overrides)
-    return Scenario(**kwargs)
+    return _input_bounds(Scenario(**kwargs), input_bounds, overrides)
