@@ -1,6 +1,9 @@
 r"""Constant algebra of the distributed MPC (paper eqs. 28, 32, 33, Lemma 1, Theorem 1).
 
-Everything here is built once per controller; nothing depends on the observations.
+Everything here is built once per controller; nothing depends on the observations, except
+:class:`TangentTerms`, a cache of the terms that depend on the rounded baseline tangent
+(``z``, ``Pi``, the QP Hessians and their prepared GPNN form). :class:`MPCDesign` holds the
+constant part shared by every local MPC.
 
 Model (eq. 28)
 --------------
@@ -62,12 +65,19 @@ import numpy as np
 import scipy.linalg
 
 __all__ = [
+    "MPCDesign",
+    "TangentTerms",
     "TerminalWeight",
     "double_integrator",
+    "error_bounds",
     "path_parameter_matrix",
     "prediction_matrices",
     "terminal_weight",
+    "weight",
 ]
+
+_NX = 4  # error state [pos x, pos y, vel x, vel y]
+_PREP_CACHE = 8  # gathered batched GPNN problems kept (per tuple of Hessian rows)
 
 
 def double_integrator(T: float, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -232,3 +242,186 @@ def terminal_weight(h, p, Q, R, margin: float = 0.1) -> TerminalWeight:
     F = Q_M - stage - Ak.T @ Q_M @ Ak
     F = 0.5 * (F + F.T)
     return TerminalWeight(kappa, Q_M, F, P, Ak, float(margin))
+
+
+class MPCDesign:
+    """The constant part of every local MPC (shared by all agents: identical robots).
+
+    Parameters
+    ----------
+    T : float
+        Sampling period, s.
+    M, N : int
+        Prediction and control horizons, steps.
+    Q : sequence of two (4, 4) arrays
+        Stage weights of the error state, task and null space.
+    R : sequence of two (2, 2) arrays
+        Input weights.
+    u_max : float
+        Input bound, m/s^2 (eq. 35).
+    error_bounds : ndarray (4,) or None
+        Bounds on ``|l|`` componentwise ``[pos, pos, vel, vel]`` (m, m/s), eq. 36; None: none.
+    terminal_margin : float
+        ``eps`` of Lemma 1's Lyapunov equation.
+
+    Attributes
+    ----------
+    h, p : ndarray
+        Eq. 28.
+    S_x, S_u : ndarray (4M, 4), (4M, 2N)
+        Eq. 32.
+    terminal : tuple of two TerminalWeight
+        Per space.
+    Qbar, Rbar : ndarray (2, 4M, 4M), (2, 2N, 2N)
+    A : ndarray (mc, 2N)
+        ``[I; S_u]`` (or ``I`` without error bounds), constant.
+    lower, upper : ndarray (mc,)
+        Bounds on ``A u`` before the free response is subtracted from the state rows.
+    """
+
+    def __init__(self, T, M, N, Q, R, u_max, error_bounds, terminal_margin):
+        self.T, self.M, self.N = float(T), int(M), int(N)
+        self.nu = 2 * self.N
+        self.h, self.p = double_integrator(self.T)
+        self.S_x, self.S_u = prediction_matrices(self.h, self.p, self.M, self.N)
+        self.S_xv = self.S_x[:, 2:]  # relative coordinates: x(k) = [0, 0, v]
+        self.Q = np.stack([np.asarray(q, dtype=float) for q in Q])
+        self.R = np.stack([np.asarray(r, dtype=float) for r in R])
+        self.terminal: tuple[TerminalWeight, ...] = tuple(
+            terminal_weight(self.h, self.p, self.Q[s], self.R[s], terminal_margin) for s in (0, 1)
+        )
+        M, nu = self.M, self.nu
+        self.Qbar = np.zeros((2, _NX * M, _NX * M))
+        for s in (0, 1):
+            for j in range(M):
+                w = self.terminal[s].Q_M if j == M - 1 else self.Q[s]
+                self.Qbar[s, _NX * j : _NX * (j + 1), _NX * j : _NX * (j + 1)] = w
+        self.Rbar = np.stack([np.kron(np.eye(self.N), self.R[s]) for s in (0, 1)])
+        self.SuQ = np.einsum("ij,sik->sjk", self.S_u, self.Qbar)  # S_u' Qbar, (2, nu, 4M)
+        self.SuQ2 = 2.0 * self.SuQ
+        self.H0 = 2.0 * (self.SuQ @ self.S_u + self.Rbar)  # (2, nu, nu)
+        self.u_max = float(u_max)
+        self.has_state_bounds = error_bounds is not None
+        ub = np.full(nu, self.u_max)
+        if self.has_state_bounds:
+            xb = np.tile(np.asarray(error_bounds, dtype=float), M)
+            self.A = np.vstack([np.eye(nu), self.S_u])
+            self.upper = np.concatenate([ub, xb])
+        else:
+            self.A = np.eye(nu)
+            self.upper = ub
+        self.lower = -self.upper
+        self.mc = self.A.shape[0]
+        self.steps = self.T * np.arange(1, M + 2)  # T j, j = 1 .. M + 1 (times v_s later)
+
+
+class TangentTerms:
+    """Cached tangent terms (per space and rounded tangent) and the library of distinct QP
+    Hessians (per space, rounded tangent and neighbour count), prepared once for the GPNN.
+
+    Attributes
+    ----------
+    z : ndarray (rows, 4)
+        ``gamma [w_pos t', w_vel t']`` per tangent row (sigma per unit error).
+    pi : ndarray (rows, M + 1, nu)
+        ``Pi = S_l S_u`` per tangent row (eq. 33).
+    B : ndarray (hessians, nu, nu)
+        Distinct Hessians met so far.
+    """
+
+    def __init__(self, design, gamma, w_pos, w_vel, W, tangent_tol, n_robots, solver):
+        self.d = design
+        self.gamma, self.w_pos, self.w_vel = float(gamma), float(w_pos), float(w_vel)
+        self.W, self.tangent_tol, self.n = float(W), float(tangent_tol), int(n_robots)
+        self.solver = solver
+        M, nu = design.M, design.nu
+        self._t_rows: dict[tuple[int, int], int] = {}
+        self.space = np.zeros(0, dtype=np.intp)
+        self.z = np.zeros((0, _NX))
+        self.pi = np.zeros((0, M + 1, nu))
+        self._b_rows: dict[tuple[int, int], int] = {}
+        self.B = np.zeros((0, nu, nu))
+        self._lib = None
+        self._gathered: dict[bytes, object] = {}
+
+    def tangent_rows(self, keys: np.ndarray) -> np.ndarray:
+        """Rows of :attr:`z` / :attr:`pi` for rounded tangent indices ``keys`` (..., 2)."""
+        out = np.empty(keys.shape, dtype=np.intp)
+        for s in (0, 1):
+            uk, inv = np.unique(keys[..., s], return_inverse=True)
+            rows = np.array([self._tangent_row(s, k) for k in uk.tolist()], dtype=np.intp)
+            out[..., s] = rows[inv.reshape(keys.shape[:-1])]
+        return out
+
+    def _tangent_row(self, s: int, k: int) -> int:
+        row = self._t_rows.get((s, k))
+        if row is None:
+            phi = k * self.tangent_tol
+            t = np.array([np.cos(phi), np.sin(phi)])
+            z = self.gamma * np.concatenate([self.w_pos * t, self.w_vel * t])
+            pi = path_parameter_matrix(z, self.d.M, self.d.M + 1) @ self.d.S_u
+            row = len(self.space)
+            self.space = np.append(self.space, s)
+            self.z = np.concatenate([self.z, z[None]])
+            self.pi = np.concatenate([self.pi, pi[None]])
+            self._t_rows[s, k] = row
+        return row
+
+    def hessian_rows(self, trows: np.ndarray, deg: np.ndarray) -> np.ndarray:
+        """Rows of :attr:`B` for tangent rows ``trows`` (E, n, 2) and neighbour counts (n,)."""
+        code = trows * (self.n + 1) + deg[None, :, None]
+        uk, inv = np.unique(code, return_inverse=True)
+        rows = np.array([self._hessian_row(*divmod(k, self.n + 1)) for k in uk.tolist()])
+        return rows.astype(np.intp)[inv.reshape(code.shape)]
+
+    def _hessian_row(self, trow: int, deg: int) -> int:
+        row = self._b_rows.get((trow, deg))
+        if row is None:
+            d, M = self.d, self.d.M
+            pi = self.pi[trow, :M]
+            piT = np.ascontiguousarray(pi.T)
+            B = d.H0[self.space[trow]] + 2.0 * self.W * deg * (piT @ pi)
+            row = len(self.B)
+            self.B = np.concatenate([self.B, 0.5 * (B + B.T)[None]])
+            self._b_rows[trow, deg] = row
+            self._lib = None
+            self._gathered = {}
+        return row
+
+    def prepared(self, brows: np.ndarray):
+        """The batched GPNN problem of Hessian rows ``brows`` (K,) and whether it is new."""
+        key = brows.tobytes()
+        prep = self._gathered.get(key)
+        if prep is not None:
+            return prep, False
+        if self._lib is None:
+            self._lib = self.solver.prepare(self.B, self.d.A)
+        prep = self._lib.take(brows)
+        if len(self._gathered) >= _PREP_CACHE:
+            self._gathered.clear()
+        self._gathered[key] = prep
+        return prep, True
+
+
+def error_bounds(position, velocity) -> np.ndarray | None:
+    """Eq. 36's bounds ``[pos, pos, vel, vel]`` (m, m/s), or None for neither."""
+    if (position is None) != (velocity is None):
+        raise ValueError("give both error bounds or neither")
+    if position is None:
+        return None
+    for b in (position, velocity):
+        if not (np.isfinite(b) and b > 0):
+            raise ValueError(f"error bounds must be positive and finite, got {b!r}")
+    return np.array([position, position, velocity, velocity], dtype=float)
+
+
+def weight(w, size: int) -> np.ndarray:
+    """A scalar ``w`` as ``w I``, or a validated symmetric positive definite matrix."""
+    arr = np.asarray(w, dtype=float)
+    if arr.ndim == 0:
+        arr = float(arr) * np.eye(size)
+    if arr.shape != (size, size) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"weight must be a scalar or a ({size}, {size}) array, got {arr.shape}")
+    if not np.allclose(arr, arr.T) or np.linalg.eigvalsh(arr)[0] <= 0:
+        raise ValueError("weights must be symmetric positive definite")
+    return arr

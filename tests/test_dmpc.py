@@ -335,7 +335,7 @@ def test_pybullet_delivers_without_collision_or_broken_grasp(scenario):
 def test_non_neighbours_do_not_change_an_agents_action(solver):
     env, obs = _env(_ring5())
     pol = DistributedMPC.from_env(env, solver=solver)
-    assert pol.controllers[0].neighbours == (1, 4)
+    assert pol.neighbours[0] == (1, 4)
     for _ in range(10):
         obs, *_ = env.step(pol.act(obs))
     O = np.stack([obs[a] for a in pol.agents]).astype(np.float64)
@@ -355,7 +355,9 @@ def test_non_neighbours_do_not_change_an_agents_action(solver):
     assert np.abs(p1[2] - b1[2]).max() > 1e-6  # the perturbed agents themselves did change
     # a neighbour's change reaches agent 0 one step later, through its message
     shake = np.zeros_like(O)
-    shake[1, pol.controllers[1]._i_vel] = 0.1  # neighbour 1's EE and base velocities
+    lay = pol.layout
+    shake[1, lay.slices["ee_vel"]] = 0.1  # neighbour 1's EE and base velocities
+    shake[1, lay.slices["base_vel"]] = 0.1
     nb = copy.deepcopy(pol)
     n1, n2 = nb.act_array(O + shake), nb.act_array(O)
     np.testing.assert_allclose(n1[0], b1[0], rtol=0, atol=tol)  # same step: no effect

@@ -150,6 +150,44 @@ class PreparedQP:
         self._tol2 = config.tol * config.tol
 
     # ----------------------------------------------------------------------------------------
+    def take(self, index) -> PreparedQP:
+        """The prepared problems ``index`` of a stacked preparation, gathered (no refactorisation).
+
+        For callers whose batch holds a few distinct ``B`` matrices many times (e.g. the MPC of
+        many envs): prepare the distinct ones once, stacked, then ``take`` the problems' rows.
+        The result equals ``prepare(B[index], A)`` (every per-problem array is gathered).
+
+        Parameters
+        ----------
+        index : array_like of int, shape (b,)
+            Rows of this preparation's batch, repeats allowed.
+
+        Returns
+        -------
+        PreparedQP
+            Stacked, with batch ``b``.
+        """
+        if not self._stacked:
+            raise ValueError("take needs a stacked preparation (B or A with a batch axis)")
+        idx = np.asarray(index)
+        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+            raise TypeError(f"index must be a 1-D integer array, got {idx.dtype} {idx.shape}")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.batch):
+            raise ValueError(f"index must lie in [0, {self.batch}), got [{idx.min()}, {idx.max()}]")
+        new = object.__new__(PreparedQP)
+        new.__dict__.update(self.__dict__)
+        for name in ("_d", "_dinv", "_Q", "_QQ2", "_W", "_Z", "_G", "_mGT", "_Binv"):
+            arr = getattr(self, name)
+            setattr(new, name, None if arr is None else arr[idx])
+        zero = None if self._zero_row is None else self._zero_row[idx]
+        new._zero_row = zero if zero is not None and zero.any() else None
+        for name in ("_P_yz", "_P_cz", "_P_zf", "_P_zu"):
+            setattr(new, name, _take_product(getattr(self, name), idx))
+        new._cache = {}
+        new.batch = int(idx.size)
+        return new
+
+    # ----------------------------------------------------------------------------------------
     def _pattern(self, act_row: np.ndarray, key: bytes | None = None) -> tuple:
         """Cached ``(idx, pinv(Q_AA), null projector or None, Q_AA)`` of a clamping pattern."""
         if key is None:
