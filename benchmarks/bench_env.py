@@ -36,8 +36,8 @@ def time_env(backend: str, steps: int) -> float:
 def time_world(backend: str, steps: int) -> float:
     env = CoopTransportEnv("example_a", backend=backend)
     env.reset(seed=0)
-    world = env.world  # the same world the env would build, stepped directly
-    u = np.zeros((env.scenario.n_robots, 2))
+    world = env.core.world  # the same world batch (B = 1) the env steps, stepped directly
+    u = np.zeros((1, env.scenario.n_robots, 2))
     start = time.perf_counter()
     for _ in range(steps):
         world.step(u, u)

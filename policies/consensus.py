@@ -181,6 +181,12 @@ class FeedforwardConsensusPolicy(ConsensusPolicy):
     The law of the module docstring's second item: converges exactly on a constant-velocity
     reference. Same parameters and defaults as :class:`ConsensusPolicy`; its ``k_d`` (1/s)
     multiplies ``v_i - v_ri``.
+
+    Agent i observes its own served reference velocity (the derivative of its node's position,
+    eq. 27's correction included) but not a neighbour's path-parameter rate, so a neighbour's
+    reference velocity ``v_rj`` is rebuilt at the nominal rate ``v_s``; the two agree wherever
+    eq. 27's correction is off (Example A's default) and differ by the neighbour's correction
+    otherwise.
     """
 
     name = "consensus_ff"

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from nmm_envs.envs.coop_transport import CoopTransportEnv
+from nmm_envs.task.virtual_structure import VirtualStructure
 from policies.consensus import ConsensusPolicy, FeedforwardConsensusPolicy
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -23,20 +24,29 @@ def _stepped_env(steps=3):
 
 def _hand_law(env, feedforward):
     """The law of DESIGN.md (or its feedforward variant) from the simulator's own state."""
-    s, refs, adj = env.world.state(), env.task.references, env.scenario.adjacency
+    s, refs, sc = env.world.state(), env.task.references, env.scenario
+    adj = sc.adjacency
     k_p, k_d, g, c = GAINS["k_p"], GAINS["k_d"], GAINS["g"], GAINS["coupling"]
     out = np.zeros((3, 4))
-    for cols, pos, vel, ref in (
-        (slice(0, 2), s.ee_pos, s.ee_vel, refs.ee),
-        (slice(2, 4), s.base_pos, s.base_vel, refs.base),
+    # agent i observes its own served reference velocity, but not a neighbour's path-parameter
+    # rate: the feedforward law rebuilds a neighbour's reference velocity at the nominal v_s
+    nominal = {
+        "ee": VirtualStructure(sc.baseline, sc.ee_offsets, sc.v_s).nodes(refs.sigma_ee).vel,
+        "base": VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s).nodes(
+            refs.sigma_base, scale=refs.scale).vel,
+    }
+    for part, cols, pos, vel, ref in (
+        ("ee", slice(0, 2), s.ee_pos, s.ee_vel, refs.ee),
+        ("base", slice(2, 4), s.base_pos, s.base_vel, refs.base),
     ):
         e = pos - ref.pos
         d = vel - ref.vel if feedforward else vel
+        d_nb = vel - nominal[part] if feedforward else vel
         for i in range(3):
             u = -k_p * e[i] - k_d * d[i]
             for j in range(3):
                 if adj[i, j]:
-                    u = u - c * ((e[i] - e[j]) + g * (d[i] - d[j]))
+                    u = u - c * ((e[i] - e[j]) + g * (d[i] - d_nb[j]))
             out[i, cols] = u / env.scenario.u_max
     return out
 

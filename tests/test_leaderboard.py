@@ -230,7 +230,8 @@ def test_aggregate_matches_direct_iqm(records, mini):
             assert overall[metric]["iqm"] == pytest.approx(trim_mean(x, 0.25), rel=1e-12)
             assert overall[metric]["n"] == len(x) == 4
             lo, hi = overall[metric]["ci"]
-            assert x.min() <= lo <= hi <= x.max()
+            ulp = 1e-12 * np.abs(x).max()  # the bootstrap's own rounding
+            assert x.min() - ulp <= lo <= hi <= x.max() + ulp
         score = trim_mean([episode_score(r) for r in mine], 0.25)
         assert overall["score"]["iqm"] == pytest.approx(score)
         assert overall["success_rate"]["value"] == np.mean([r["delivered"] for r in mine])
