@@ -80,9 +80,10 @@ def recovery_time(tr: Trace, start: float, until: float) -> float:
 def metrics(tr: Trace, u_max: float) -> dict:
     # where the baseline ends its reference stops (sigma is capped, the reference velocity
     # drops to zero): a ~1 cm blip in the last second that says nothing about convergence.
-    # Settling and recovery are judged up to END_MARGIN seconds before the nominal end.
+    # Settling, recovery and the RMS errors are judged up to END_MARGIN seconds before the
+    # nominal end.
     end = SCENARIOS[tr.scenario]().duration - END_MARGIN
-    late = tr.t > 15.0
+    late = (tr.t > 15.0) & (tr.t < end)
     if tr.scenario == "example_a":  # the disturbance window and 10 s after it are excluded
         late &= ~((tr.t >= 50.0) & (tr.t < 65.0))
     rms = lambda x: float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")  # noqa: E731
