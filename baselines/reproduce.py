@@ -2,6 +2,7 @@
 
     python -m baselines.reproduce [--backends ideal pybullet] [--out outputs/reproduction]
                                   [--duration SECONDS] [--no-video] [--no-sensitivity]
+                                  [--docs docs/figures]
 
 Runs DMPC, the paper's consensus law (``consensus``) and its feedforward variant
 (``consensus_ff``, a stronger baseline) on ``ExampleA-v0`` and DMPC on ``ExampleB-v0`` on each
@@ -12,7 +13,8 @@ PyBullet Example B run, a Markdown table of the metrics, the paper's claims (DES
 "Reproduction targets") checked one by one as held / not held with the measured figures, and
 the sensitivity of the synchronisation claim B3 to the gains the paper omits
 (:mod:`baselines.repro_sensitivity`). No controller is tuned to make a claim hold; the claims
-about "consensus" are judged on the paper's law.
+about "consensus" are judged on the paper's law. ``--docs DIR`` also copies the figures the
+README shows (:data:`README_FIGURES`) into DIR.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 
 import numpy as np
 
@@ -37,6 +40,13 @@ SETTLED = (40.0, 50.0)  # s: Example A's settled window before the disturbance (
 # are blended over +-3; "before" starts past the obstacles (sigma ~13-20), "after" stops short
 # of the path's end at 50 (where the references stop).
 SWITCH_WINDOWS = {"before": (20.0, 27.0), "during": (27.0, 43.0), "after": (43.0, 47.0)}
+README_FIGURES = (
+    "example_a_pybullet_tracking_errors.png",
+    "example_a_pybullet_inputs.png",
+    "example_b_pybullet_dmpc_trajectories.png",
+    "example_b_pybullet_sync_errors.png",
+)
+"""The reproduction figures the README shows (from ``docs/figures``, copied by ``--docs``)."""
 SWITCH_MARGIN = 0.2  # B4 needs the switch's peak EE error 20% above the peaks before and after
 
 
@@ -161,7 +171,7 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             20.0,
             d["settling_time"] <= 15.0 and d["rms_ee_vel_error_after_15s"] < TOL,
             f"settling {d['settling_time']:.1f} s, RMS EE/base error after 15 s "
-            f"{100 * d['rms_ee_error_after_15s']:.2f}/{100 * d['rms_base_error_after_15s']:.2f} cm",
+            f"{100 * d['rms_ee_error_after_15s']:.2g}/{100 * d['rms_base_error_after_15s']:.2g} cm",
         )
         spread = c.get("settled_error_spread", float("nan"))
         claim(
@@ -302,6 +312,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--no-sensitivity", action="store_true", help="skip the gamma/W sensitivity of B3"
     )
+    parser.add_argument(
+        "--docs", default=None, help="also copy the README's figures into this folder"
+    )
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -382,6 +395,15 @@ def main(argv=None) -> int:
     print()
     print(claim_md)
     print(sens_md)
+    if args.docs:
+        docs = pathlib.Path(args.docs)
+        docs.mkdir(parents=True, exist_ok=True)
+        copied = [
+            shutil.copy2(out / name, docs / name)
+            for name in README_FIGURES
+            if (out / name).is_file()
+        ]
+        print(f"copied {len(copied)} README figures to {docs}")
     print(f"\nwrote {len(written) + 2} files to {out}")
     return 0
 

@@ -14,7 +14,9 @@ pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
 
 def test_reproduction_command_writes_every_figure_and_the_table(tmp_path, capsys):
-    assert reproduce.main(["--duration", "2", "--out", str(tmp_path)]) == 0
+    docs = tmp_path / "docs"
+    assert reproduce.main(["--duration", "2", "--out", str(tmp_path), "--docs", str(docs)]) == 0
+    assert sorted(p.name for p in docs.iterdir()) == sorted(reproduce.README_FIGURES)
     names = {p.name for p in tmp_path.iterdir()}
     for backend in ("ideal", "pybullet"):
         for scenario in ("example_a", "example_b"):
