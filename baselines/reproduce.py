@@ -287,8 +287,10 @@ def markdown_table(results: dict) -> str:
 def claims_table(claims: list[dict]) -> str:
     rows = ["| backend | id | claim | held | measured |", "| --- | --- | --- | --- | --- |"]
     verdict = {True: "held", False: "NOT held", None: "n/a"}
+    cell = lambda text: text.replace("|", "\\|")  # noqa: E731 - "|u|" inside a table cell
     rows += [
-        f"| {c['backend']} | {c['id']} | {c['claim']} | {verdict[c['held']]} | {c['measured']} |"
+        f"| {c['backend']} | {c['id']} | {cell(c['claim'])} | {verdict[c['held']]} | "
+        f"{cell(c['measured'])} |"
         for c in claims
     ]
     return "\n".join(rows)
