@@ -2,6 +2,7 @@
 
     python -m baselines.reproduce [--backends ideal pybullet] [--out outputs/reproduction]
                                   [--duration SECONDS] [--no-video] [--no-sensitivity]
+                                  [--docs docs/figures]
 
 Runs DMPC, the paper's consensus law (``consensus``) and its feedforward variant
 (``consensus_ff``, a stronger baseline) on ``ExampleA-v0`` and DMPC on ``ExampleB-v0`` on each
@@ -12,7 +13,8 @@ PyBullet Example B run, a Markdown table of the metrics, the paper's claims (DES
 "Reproduction targets") checked one by one as held / not held with the measured figures, and
 the sensitivity of the synchronisation claim B3 to the gains the paper omits
 (:mod:`baselines.repro_sensitivity`). No controller is tuned to make a claim hold; the claims
-about "consensus" are judged on the paper's law.
+about "consensus" are judged on the paper's law. ``--docs DIR`` also copies the figures the
+README shows (:data:`README_FIGURES`) into DIR.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 
 import numpy as np
 
@@ -37,6 +40,13 @@ SETTLED = (40.0, 50.0)  # s: Example A's settled window before the disturbance (
 # are blended over +-3; "before" starts past the obstacles (sigma ~13-20), "after" stops short
 # of the path's end at 50 (where the references stop).
 SWITCH_WINDOWS = {"before": (20.0, 27.0), "during": (27.0, 43.0), "after": (43.0, 47.0)}
+README_FIGURES = (
+    "example_a_pybullet_tracking_errors.png",
+    "example_a_pybullet_inputs.png",
+    "example_b_pybullet_dmpc_trajectories.png",
+    "example_b_pybullet_sync_errors.png",
+)
+"""The reproduction figures the README shows (from ``docs/figures``, copied by ``--docs``)."""
 SWITCH_MARGIN = 0.2  # B4 needs the switch's peak EE error 20% above the peaks before and after
 
 
@@ -80,9 +90,10 @@ def recovery_time(tr: Trace, start: float, until: float) -> float:
 def metrics(tr: Trace, u_max: float) -> dict:
     # where the baseline ends its reference stops (sigma is capped, the reference velocity
     # drops to zero): a ~1 cm blip in the last second that says nothing about convergence.
-    # Settling and recovery are judged up to END_MARGIN seconds before the nominal end.
+    # Settling, recovery and the RMS errors are judged up to END_MARGIN seconds before the
+    # nominal end.
     end = SCENARIOS[tr.scenario]().duration - END_MARGIN
-    late = tr.t > 15.0
+    late = (tr.t > 15.0) & (tr.t < end)
     if tr.scenario == "example_a":  # the disturbance window and 10 s after it are excluded
         late &= ~((tr.t >= 50.0) & (tr.t < 65.0))
     rms = lambda x: float(np.sqrt(np.mean(np.square(x)))) if x.size else float("nan")  # noqa: E731
@@ -160,7 +171,7 @@ def check_claims(results: dict, backend: str) -> list[dict]:
             20.0,
             d["settling_time"] <= 15.0 and d["rms_ee_vel_error_after_15s"] < TOL,
             f"settling {d['settling_time']:.1f} s, RMS EE/base error after 15 s "
-            f"{100 * d['rms_ee_error_after_15s']:.2f}/{100 * d['rms_base_error_after_15s']:.2f} cm",
+            f"{100 * d['rms_ee_error_after_15s']:.2g}/{100 * d['rms_base_error_after_15s']:.2g} cm",
         )
         spread = c.get("settled_error_spread", float("nan"))
         claim(
@@ -276,8 +287,10 @@ def markdown_table(results: dict) -> str:
 def claims_table(claims: list[dict]) -> str:
     rows = ["| backend | id | claim | held | measured |", "| --- | --- | --- | --- | --- |"]
     verdict = {True: "held", False: "NOT held", None: "n/a"}
+    cell = lambda text: text.replace("|", "\\|")  # noqa: E731 - "|u|" inside a table cell
     rows += [
-        f"| {c['backend']} | {c['id']} | {c['claim']} | {verdict[c['held']]} | {c['measured']} |"
+        f"| {c['backend']} | {c['id']} | {cell(c['claim'])} | {verdict[c['held']]} | "
+        f"{cell(c['measured'])} |"
         for c in claims
     ]
     return "\n".join(rows)
@@ -300,6 +313,9 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--no-sensitivity", action="store_true", help="skip the gamma/W sensitivity of B3"
+    )
+    parser.add_argument(
+        "--docs", default=None, help="also copy the README's figures into this folder"
     )
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -381,6 +397,15 @@ def main(argv=None) -> int:
     print()
     print(claim_md)
     print(sens_md)
+    if args.docs:
+        docs = pathlib.Path(args.docs)
+        docs.mkdir(parents=True, exist_ok=True)
+        copied = [
+            shutil.copy2(out / name, docs / name)
+            for name in README_FIGURES
+            if (out / name).is_file()
+        ]
+        print(f"copied {len(copied)} README figures to {docs}")
     print(f"\nwrote {len(written) + 2} files to {out}")
     return 0
 
