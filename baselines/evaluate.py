@@ -9,11 +9,17 @@ identify it (suite version, policy and its fingerprint, task and its fingerprint
 
 Episodes run in local processes (``workers`` > 1, :class:`~concurrent.futures.
 ProcessPoolExecutor` with the ``spawn`` start method), in this process (``workers=1``), or as
-Ray tasks (``ray_address``). Every finished episode is written at once to the cache, one JSON
-file per (policy, task, seed), atomically (temp file + :func:`os.replace`); a rerun, or a run
-after an interruption, loads finished episodes and computes only the missing ones. A cache
-entry is used only if its key matches: suite version, policy fingerprint, task fingerprint
-(which covers episode-length caps and backend) and a hash of the ``nmm_envs`` source.
+Ray tasks (``ray_address``). The process that runs an episode writes its record to the cache
+at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
+so a ``kill -9`` of the parent loses only the episodes in flight; worker processes end when
+the parent dies (``PR_SET_PDEATHSIG`` on Linux, plus a thread watching the parent pid). A rerun,
+or a run after an interruption, loads finished episodes and computes only the missing ones.
+A cache entry is used only if its key matches (suite version, policy fingerprint, task
+fingerprint -- which covers episode-length caps and backend -- and a hash of the ``nmm_envs``
+source) and it passes validation and its checksum; an invalid entry is recomputed with a
+warning. Episodes are claimed before they run, so concurrent runs on one cache compute each
+episode once (one waits for the other's records); the cache folder is checked for
+writability before any episode runs. See :mod:`baselines.episode_cache`.
 
 Episodes are deterministic given the seed: the env seeds its initial-state noise from it and
 the policy is reset with it, so reruns give the same numbers (timing fields aside:
@@ -27,9 +33,10 @@ import hashlib
 import json
 import multiprocessing
 import os
+import signal
 import socket
 import sys
-import tempfile
+import threading
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -38,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .episode_cache import CacheError, Claims, atomic_write, check_writable, read_record, seal
 from .registry import PolicyError, PolicySpec, PolicyUnavailable
 from .stats import METRICS
 from .suite import Suite, Task
@@ -47,6 +55,7 @@ __all__ = [
     "EPISODE_METRICS",
     "TIMING_FIELDS",
     "Cache",
+    "CacheError",
     "EpisodeError",
     "Job",
     "atomic_write",
@@ -196,7 +205,11 @@ def _incompatible_result() -> dict:
 
 
 class Cache:
-    """One JSON file per (policy, task, seed) under ``root/<suite version>/<policy slug>/``."""
+    """One JSON file per (policy, task, seed) under ``root/<suite version>/<policy slug>/``.
+
+    Records are sealed and validated (:mod:`baselines.episode_cache`); claims keep concurrent
+    runs on one cache from computing an episode twice.
+    """
 
     def __init__(self, root):
         self.root = Path(root)
@@ -206,18 +219,9 @@ class Cache:
         return self.root / suite.version / job.policy.slug / fname
 
     def load(self, job: Job, suite: Suite, key: dict) -> dict | None:
-        """The cached record of ``job`` if present, readable and keyed by ``key``; else None."""
-        p = self.path(job, suite)
-        try:
-            rec = json.loads(p.read_text())
-        except FileNotFoundError:
-            return None
-        except (OSError, ValueError) as exc:
-            warnings.warn(f"ignoring unreadable cache file {p}: {exc}", stacklevel=2)
-            return None
-        if not isinstance(rec, dict) or {k: rec.get(k) for k in key} != key:
-            return None  # stale: other code, model, suite or task definition
-        return rec
+        """The cached record of ``job`` if present, readable, keyed by ``key`` and valid
+        (:func:`~baselines.episode_cache.validate`; an invalid one warns); else None."""
+        return read_record(self.path(job, suite), key)
 
     def store(self, job: Job, suite: Suite, record: dict) -> Path:
         """Write ``record`` atomically (:func:`atomic_write`)."""
@@ -227,25 +231,45 @@ class Cache:
         return p
 
 
-def atomic_write(path, write) -> None:
-    """Create or replace ``path`` atomically: ``write(file)`` fills a temp file in the same
-    folder, which is fsynced and renamed over ``path`` (:func:`os.replace`); if ``write``
-    raises, the temp file is removed and ``path`` is untouched. Permissions follow the umask.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, "w") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def _run_and_store(runner, job: Job, suite: Suite, key: dict, cache_root) -> dict:
+    """Run one episode and, with a cache, write its sealed record there at once (in the worker,
+    so that a killed parent loses only the episodes in flight). Returns the record."""
+    rec = seal(_record(job, suite, key, runner(job.policy, job.task, job.seed)), key)
+    if cache_root is not None:
+        Cache(cache_root).store(job, suite, rec)
+    return rec
+
+
+def _worker_init(parent: int) -> None:
+    """Worker processes end when the parent dies: ``PR_SET_PDEATHSIG`` (Linux) and, as a
+    fallback, a thread that exits the process when its parent pid changes."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _check_cache_paths(cache: Cache, jobs, suite: Suite) -> None:
+    """Fail before any episode runs if the cache cannot take the records of ``jobs``."""
+    check_writable(cache.root, "cache folder")
+    for job in jobs:
+        p = cache.path(job, suite)
+        if p.is_dir():
+            raise CacheError(f"cache entry {str(p)!r} is a directory, not a file")
+        if p.parent.exists() and not p.parent.is_dir():
+            raise CacheError(f"cache folder {str(p.parent)!r} is a file, not a folder")
 
 
 def _compatibility(specs, suite: Suite) -> dict:
@@ -295,7 +319,7 @@ def _check_reachable(address, timeout: float = 5.0) -> None:
         raise RayUnavailable(f"cannot reach Ray at {address!r}: {exc}") from None
 
 
-def _ray_run(jobs, runner, address, on_done) -> None:
+def _ray_run(items, address, on_done) -> None:
     try:
         import ray
     except ImportError:
@@ -312,8 +336,8 @@ def _ray_run(jobs, runner, address, on_done) -> None:
             )
         except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, ValueError, ...
             raise RayUnavailable(f"cannot connect to Ray at {address!r}: {exc}") from exc
-    remote = ray.remote(num_cpus=1)(runner)
-    refs = {remote.remote(j.policy, j.task, j.seed): j for j in jobs}
+    remote = ray.remote(num_cpus=1)(_run_and_store)
+    refs = {remote.remote(*args): job for job, args in items}
     pending = list(refs)
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
@@ -386,7 +410,6 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     specs = list(specs)
-    compat = _compatibility(specs, suite)
     cache = Cache(cache_dir) if cache_dir is not None else None
     env_fp = env_fingerprint()
     jobs = [
@@ -395,21 +418,23 @@ def evaluate(
         for t in suite.tasks
         for e, seed in enumerate(t.episode_seeds)
     ]
+    if cache is not None:
+        _check_cache_paths(cache, jobs, suite)  # before any episode runs
+    compat = _compatibility(specs, suite)
+    keys = [_key(job, suite, env_fp) for job in jobs]
     records: dict[int, dict] = {}
     todo = []
     for i, job in enumerate(jobs):
-        key = _key(job, suite, env_fp)
         reason = compat[job.policy.name, job.task.task_id]
         if reason is not None:
-            records[i] = _record(job, suite, key, _incompatible_result(), compatible=False)
+            records[i] = _record(job, suite, keys[i], _incompatible_result(), compatible=False)
             records[i]["incompatible_reason"] = reason
             continue
-        hit = cache.load(job, suite, key) if cache is not None else None
+        hit = cache.load(job, suite, keys[i]) if cache is not None else None
         if hit is not None:
-            records[i] = hit
+            records[i] = _unsealed(hit)
         else:
             todo.append(i)
-    index = {id(jobs[i]): i for i in todo}
     bar = tqdm(
         total=len(jobs),
         initial=len(jobs) - len(todo),
@@ -417,42 +442,82 @@ def evaluate(
         desc=f"{suite.name} episodes",
         unit="ep",
     )
+    claims = Claims(cache.root) if cache is not None else None
+    cache_root = None if cache is None else str(cache.root)
+    index = {id(jobs[i]): i for i in todo}
 
-    def done(job: Job, result: dict) -> None:
+    def done(job: Job, rec: dict) -> None:
         i = index[id(job)]
-        rec = _record(job, suite, _key(job, suite, env_fp), result)
-        if cache is not None:
-            cache.store(job, suite, rec)
-        records[i] = rec
+        records[i] = _unsealed(rec)
+        if claims is not None:
+            claims.release(cache.path(job, suite))
         bar.update(1)
 
-    pending = [jobs[i] for i in todo]
     try:
-        if ray_address is not None and pending:
-            _ray_run(pending, runner, ray_address, done)
-        elif workers == 1 or len(pending) <= 1:
-            for job in pending:
-                try:
-                    result = runner(job.policy, job.task, job.seed)
-                except Exception as exc:
-                    raise EpisodeError(_where(job, exc)) from exc
-                done(job, result)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(min(workers, len(pending)), mp_context=ctx) as pool:
-                futures = {pool.submit(runner, j.policy, j.task, j.seed): j for j in pending}
-                try:
-                    for fut in as_completed(futures):
-                        job = futures[fut]
-                        try:
-                            result = fut.result()
-                        except Exception as exc:
-                            raise EpisodeError(_where(job, exc)) from exc
-                        done(job, result)
-                except BaseException:
-                    for f in futures:
-                        f.cancel()
-                    raise
+        waiting, first = todo, True
+        while waiting:
+            mine, others = [], []
+            for i in waiting:
+                if cache is not None:
+                    # another run may have finished it meanwhile, or hold it now
+                    hit = None if first else cache.load(jobs[i], suite, keys[i])
+                    if hit is not None:
+                        records[i] = _unsealed(hit)
+                        bar.update(1)
+                        continue
+                    if not claims.try_claim(cache.path(jobs[i], suite)):
+                        others.append(i)
+                        continue
+                mine.append(i)
+            items = [(jobs[i], (runner, jobs[i], suite, keys[i], cache_root)) for i in mine]
+            _execute(items, workers, ray_address, done)
+            waiting, first = others, False
+            if waiting:
+                time.sleep(0.2)  # episodes claimed by a concurrent run: wait for its records
     finally:
+        if claims is not None:
+            claims.release_all()
         bar.close()
     return [records[i] for i in range(len(jobs))]
+
+
+def _unsealed(record: dict) -> dict:
+    """A record without its cache checksum (a storage detail that covers timing fields)."""
+    return {k: v for k, v in record.items() if k != "checksum"}
+
+
+def _execute(items, workers: int, ray_address, done) -> None:
+    """Run ``items`` (job, args of :func:`_run_and_store`) in this process, local worker
+    processes or Ray; ``done(job, record)`` for each finished one."""
+    if not items:
+        return
+    if ray_address is not None:
+        _ray_run(items, ray_address, done)
+    elif workers == 1 or len(items) <= 1:
+        for job, args in items:
+            try:
+                rec = _run_and_store(*args)
+            except Exception as exc:
+                raise EpisodeError(_where(job, exc)) from exc
+            done(job, rec)
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            min(workers, len(items)),
+            mp_context=ctx,
+            initializer=_worker_init,
+            initargs=(os.getpid(),),
+        ) as pool:
+            futures = {pool.submit(_run_and_store, *args): job for job, args in items}
+            try:
+                for fut in as_completed(futures):
+                    job = futures[fut]
+                    try:
+                        rec = fut.result()
+                    except Exception as exc:
+                        raise EpisodeError(_where(job, exc)) from exc
+                    done(job, rec)
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise

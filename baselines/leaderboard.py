@@ -21,7 +21,15 @@ The default run (reference policies and the shipped checkpoint, 2 workers) takes
 2.5 minutes on 2 cores, a rerun a few seconds (all cached); see :mod:`baselines.suite`.
 
 Bad input (unknown policy, suite or task, missing or incompatible model file, Ray not
-installed) exits with status 2 and a one-line message; a failing episode exits with status 1.
+installed, an output or cache folder that cannot be written: checked before any episode runs)
+exits with status 2 and a one-line message; a failing episode exits with status 1.
+
+Faults: every worker writes the episodes it finished to the cache itself, atomically, so a
+``kill -9`` of the leaderboard loses only the episodes in flight, and the workers end with
+their parent; two runs on one cache claim episodes and never compute one twice; every cached
+record is validated and checksummed, and one that fails is recomputed with a warning
+(:mod:`baselines.episode_cache`). A run capped before any episode can deliver (``--quick``)
+says so in the table instead of ranking by a success rate that is 0 for all.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import sys
 import time
 from pathlib import Path
 
+from .episode_cache import CacheError, check_writable
 from .evaluate import (
     EPISODE_METRICS,
     TIMING_FIELDS,
@@ -44,7 +53,7 @@ from .registry import REFERENCE_POLICIES, PolicyError, default_policies, resolve
 from .stats import METRICS, N_RESAMPLES, aggregate
 from .suite import QUICK_EPISODES, QUICK_MAX_CYCLES, SUITES, TaskError, get_suite
 
-__all__ = ["build_results", "main", "markdown", "plot", "run"]
+__all__ = ["build_results", "capped_no_delivery", "main", "markdown", "plot", "run"]
 
 PER_EPISODE = (
     ("seed", "delivered", "failure", "compatible")
@@ -82,6 +91,12 @@ def build_results(suite, specs, records, agg, meta=None) -> dict:
     }
 
 
+def capped_no_delivery(suite, records) -> bool:
+    """True for a run whose episode cap (``--quick``, ``--max-cycles``) left no episode of any
+    policy delivering: its success rates are 0 by construction and are not a ranking."""
+    return bool(suite.capped.get("max_cycles")) and not any(r["delivered"] for r in records)
+
+
 def _cell(est: dict, fmt: str, scale: float, ci: bool) -> str:
     if est.get("iqm", est.get("value")) is None:
         return "n/a"
@@ -109,12 +124,21 @@ def markdown(results: dict, suite) -> str:
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
     ]
+    no_delivery = results["meta"].get("capped_no_delivery", False)
+    if no_delivery:
+        lines[1:1] = [
+            "",
+            f"**Capped run** ({suite.capped}): the episodes stop before any policy can deliver "
+            "the object, so the success rate is 0 for every policy and says nothing; the "
+            "order below is by score only. Use capped runs to check that policies run, not to "
+            "rank them.",
+        ]
     for row in agg["ranking"]:
         o = pol[row["policy"]]["overall"]
         cells = [
             str(row["rank"]),
             f"`{row['policy']}`",
-            _cell(o["success_rate"], "{:.0f}%", 100.0, True),
+            "n/a (capped)" if no_delivery else _cell(o["success_rate"], "{:.0f}%", 100.0, True),
             _cell(o["score"], "{:.3f}", 1.0, True),
         ]
         cells += [_cell(o[m], fmt, sc, ci) for m, _, sc, fmt, ci in TABLE]
@@ -280,8 +304,10 @@ def run(args) -> dict:
     if len(set(names)) != len(names):
         raise PolicyError(f"policy names repeat: {names}")
     specs = [resolve(n) for n in names]
-    out = Path(args.out)
+    out = check_writable(args.out, "output folder")  # before any episode runs
     cache = None if args.no_cache else Path(args.cache) if args.cache else out / "cache"
+    if cache is not None:
+        check_writable(cache, "cache folder")
     t0 = time.perf_counter()
     records = evaluate(
         specs,
@@ -299,6 +325,7 @@ def run(args) -> dict:
         "wall_time_s": wall,
         "workers": args.workers or default_workers(),
         "ray": args.ray,
+        "capped_no_delivery": capped_no_delivery(suite, records),
     }
     results = build_results(suite, specs, records, agg, meta)
     out.mkdir(parents=True, exist_ok=True)
@@ -337,7 +364,7 @@ def main(argv=None) -> int:
         return 0
     try:
         run(args)
-    except (PolicyError, TaskError, ImportError) as exc:
+    except (PolicyError, TaskError, ImportError, CacheError) as exc:
         print(f"nmm-leaderboard: error: {exc}", file=sys.stderr)
         return 2
     except EpisodeError as exc:
