@@ -326,7 +326,7 @@ class DistributedMPC(Policy):
             self._records.append((self._terms.B[brows], c, lo.copy(), hi.copy()))
         U = U.reshape(E, n, 2, d.nu)
         # each agent's message: its predicted path parameters sigma(k+1 .. k+M+1 | k)
-        self._sigma_msg = self._s0 + (self._pi @ U[..., None])[..., 0]
+        self._sigma_msg = self._s0 + np.einsum("ensmj,ensj->ensm", self._pi, U)
         self._has_msg[:] = True
         self._plan = U
         u = U[..., :2].reshape(E, n, 4)
@@ -355,7 +355,7 @@ class DistributedMPC(Policy):
         sigma = o["sigma"]  # (E, n, 2)
         l0 = np.concatenate([-rp[..., 0, :], v - rv[..., 0, :]], axis=-1)  # (E, n, 2, 4)
         ahead = np.concatenate([rp[..., 1:, :], rv[..., 1:, :]], axis=-1)  # (E, n, 2, M, 4)
-        l_free = v @ d.S_xv.T
+        l_free = (v.reshape(-1, 2) @ d.S_xv.T).reshape(E, n, 2, _NX * M)  # one gemm
         l_free -= ahead.reshape(E, n, 2, _NX * M)  # (E, n, 2, 4M)
 
         # rounded tangent per space -> z, Pi (cached rows)
@@ -364,7 +364,7 @@ class DistributedMPC(Policy):
         z, pi = self._terms.z[trows], self._terms.pi[trows]
 
         # path-parameter free response s_0, (E, n, 2, M + 1)
-        zl = (l_free.reshape(E, n, 2, M, _NX) @ z[..., :, None])[..., 0]
+        zl = np.einsum("ensmk,ensk->ensm", l_free.reshape(E, n, 2, M, _NX), z)
         s0 = np.empty((E, n, 2, M + 1))
         s0[..., 0] = 0.0
         np.cumsum(zl, axis=-1, out=s0[..., 1:])
@@ -381,8 +381,10 @@ class DistributedMPC(Policy):
             via = np.einsum("ij,ejkm->eikm", self._adj, msg[..., 1:] - msg[..., :1]) + now_sum
             pred = np.where(self._has_msg[:, None, None, None], via, pred)
         gap = deg * s0[..., :M] - pred  # (E, n, 2, M)
-        piT = np.swapaxes(pi[..., :M, :], -1, -2)
-        c = (d.SuQ2 @ l_free[..., None] + (2.0 * self.W) * (piT @ gap[..., None]))[..., 0]
+        c = np.einsum("ensmj,ensm->ensj", pi[..., :M, :], gap)
+        c *= 2.0 * self.W
+        for s in (0, 1):  # one gemm per space: c += 2 S_u' Qbar l_free
+            c[:, :, s] += (l_free[:, :, s].reshape(E * n, -1) @ d.SuQ2[s].T).reshape(E, n, -1)
         if d.has_state_bounds:
             lo = np.empty((E, n, 2, d.mc))
             hi = np.empty((E, n, 2, d.mc))
