@@ -1,7 +1,7 @@
 """Running leaderboard episodes: the per-episode record, local-process / Ray execution, cache.
 
 One episode is (policy, task, episode seed) -> a record (a flat JSON-able dict): the env's
-episode summary (``info[agent]["episode"]``: delivered, RMS EE / base / velocity /
+episode summary (``info[agent]["episode_summary"]``: delivered, RMS EE / base / velocity /
 synchronisation / formation errors, peak |u|, saturation fraction, collision steps, peak
 internal force, steps, failure), the controller's compute time per step (time spent in
 ``policy.act``: mean and 95th percentile, seconds), the episode's wall time, and the keys that
@@ -161,7 +161,7 @@ def run_episode(spec: PolicySpec, task: Task, seed: int) -> dict:
                 obs, _, _, _, infos = env.step(actions)
         finally:
             env.close()
-    summary = next(iter(infos.values()))["episode"]
+    summary = next(iter(infos.values()))["episode_summary"]
     out = {k: summary[k] for k in EPISODE_METRICS}
     out["delivered"] = bool(out["delivered"])
     out["collision_steps"] = int(out["collision_steps"])

@@ -201,6 +201,6 @@ def run_episode(
         k += 1
         bar.update()
     bar.close()
-    trace.summary.update(info["nmm_0"]["episode"])
+    trace.summary.update(info["nmm_0"]["episode_summary"])
     env.close()
     return trace.finish()

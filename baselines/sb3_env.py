@@ -13,9 +13,8 @@ Why an adapter of our own rather than SuperSuit's ``pettingzoo_env_to_vec_env_v1
 termination explicitly (every agent ends on the same step; anything else is an error rather
 than silently padded); it keeps the terminal observation SB3 needs for bootstrapping truncated
 episodes (``info["terminal_observation"]``, ``info["TimeLimit.truncated"]``); and it writes
-SB3's Monitor record (``info["episode"] = {"r", "l", "t"}``) per agent while moving the env's
-own episode summary, which also lives under ``"episode"``, to ``info["episode_summary"]`` —
-SB3 would otherwise read the summary as a Monitor record.
+SB3's Monitor record (``info["episode"] = {"r", "l", "t"}``) per agent beside the env's own
+episode summary (``info["episode_summary"]``).
 
 :class:`BatchAgentVecEnv` is the same slot convention over the natively batched env
 (:class:`~nmm_envs.envs.vector.BatchTransportEnv`, B envs x n agents in one numpy step): what
@@ -203,8 +202,6 @@ class SharedAgentVecEnv(VecEnv):
                 rewards[s] = rew[a]
                 self._returns[s] += rew[a]
                 info = dict(team_infos.get(a, {}))
-                if "episode" in info:
-                    info["episode_summary"] = info.pop("episode")
                 infos[s] = info
             if all(ended):
                 elapsed = round(time.perf_counter() - self._t0, 6)

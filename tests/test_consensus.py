@@ -136,7 +136,7 @@ def _run_example_a(cls, **gains):
         )
         vref.append([np.linalg.norm(r.ee.vel, axis=1), np.linalg.norm(r.base.vel, axis=1)])
         formation.append(info["nmm_0"]["formation_error"])
-    summary = info["nmm_0"]["episode"]
+    summary = info["nmm_0"]["episode_summary"]
     env.close()
     return np.array(t), np.array(err), np.array(vref), np.array(formation), summary, pol
 

@@ -313,7 +313,7 @@ def test_example_a_ideal_recovers_from_the_disturbance(example_a_ideal):
 def test_pybullet_delivers_without_collision_or_broken_grasp(scenario):
     res = run_closed_loop(scenario, backend="pybullet")
     pol, rows = res["policy"], res["rows"]
-    ep = res["info"][pol.agents[0]]["episode"]
+    ep = res["info"][pol.agents[0]]["episode_summary"]
     s = tracking_summary(res, skip=(50.0, 65.0) if scenario == "example_a" else None)
     print(f"\n{scenario} PyBullet: delivered={ep['delivered']} steps={ep['steps']} "
           f"collision_steps={ep['collision_steps']} peak_internal_force="

@@ -220,7 +220,8 @@ def test_stepping_a_finished_env_raises():
     zero = {a: {"task": [0, 0], "null": [0, 0]} for a in env.agents}
     env.step(zero)
     _, _, _, trunc, info = env.step(zero)
-    assert all(trunc.values()) and "episode" in info["nmm_0"]
+    assert all(trunc.values()) and "episode_summary" in info["nmm_0"]
+    assert "episode" not in info["nmm_0"]  # SB3's Monitor key stays free
     assert env.agents == []
     with pytest.raises(RuntimeError, match="episode has ended"):
         env.step(zero)

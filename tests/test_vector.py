@@ -37,7 +37,7 @@ def _run_singles(kwargs, seeds, actions, backend="ideal"):
                        term=te[a0], trunc=tr[a0], info=info)
             if te[a0] or tr[a0]:
                 o, _ = env.reset()
-                rec["summary"] = info[a0]["episode"]
+                rec["summary"] = info[a0]["episode_summary"]
             rec["obs"] = np.stack([o[a] for a in env.possible_agents])
             steps.append(rec)
         out.append((rows[0], steps))

@@ -4,7 +4,7 @@ For single-agent RL libraries (stable-baselines3) and centralised controllers: t
 observation is every agent's observation concatenated (``n * size``), the action is the flat
 ``Box(-1, 1, (4 n,))`` of all agents' ``[task x, task y, null x, null y]``, the reward is the
 team's mean reward. ``info`` holds the per-agent infos under ``"agents"`` and, at the end,
-the episode summary under ``"episode"``.
+the episode summary under ``"episode_summary"``.
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ class CentralTransportEnv(gymnasium.Env):
         obs, rewards, terms, truncs, infos = self.par_env.step(per_agent)
         info = {"agents": infos}
         first = infos[self.agents[0]]
-        if "episode" in first:
-            info["episode_summary"] = first["episode"]
+        if "episode_summary" in first:
+            info["episode_summary"] = first["episode_summary"]
         return (
             self._joint(obs),
             float(np.mean([rewards[a] for a in self.agents])),

@@ -56,7 +56,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     ``delivery_tolerance`` of the baseline's end, with every EE path parameter at the end) or on
     failure (a grasp broke; a collision if ``terminate_on_collision``). Truncated after
     ``max_cycles`` steps (default 10% beyond the scenario's duration). The last step's info
-    holds the episode summary under ``"episode"``. Stepping a finished episode raises
+    holds the episode summary under ``"episode_summary"`` (``"episode"`` is SB3's Monitor key). Stepping a finished episode raises
     ``RuntimeError``.
 
     ## Arguments
@@ -283,7 +283,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         if terminated or truncated:
             summary = self.core.task.episode_summary(0, delivered, int(outcome.failure[0]))
             for a in self.agents:
-                infos[a]["episode"] = summary
+                infos[a]["episode_summary"] = summary
             self._finished = True
             self.agents = []
         if self.render_mode == "human":
