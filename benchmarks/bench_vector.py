@@ -2,7 +2,7 @@
 
 Random actions; observations, rewards and auto-reset included. For each batch size B:
 agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 8
-agents (a different instance per env; the generator reaches 8 robots), bytes of env state per env (the core's arrays after a
+agents (a different instance per env), bytes of env state per env (the core's arrays after a
 step, measured with ``tracemalloc``), and, when ``vmas`` is installed (``pip install vmas``),
 VMAS's ``transport`` scenario with 3 agents at the same B (``torch.set_num_threads(1)``,
 CPU). Also the single-env (B = 1) overhead of the env layer over its world: PettingZoo

@@ -56,8 +56,8 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     ``delivery_tolerance`` of the baseline's end, with every EE path parameter at the end) or on
     failure (a grasp broke; a collision if ``terminate_on_collision``). Truncated after
     ``max_cycles`` steps (default 10% beyond the scenario's duration). The last step's info
-    holds the episode summary under ``"episode_summary"`` (``"episode"`` is SB3's Monitor key). Stepping a finished episode raises
-    ``RuntimeError``.
+    holds the episode summary under ``"episode_summary"`` (``"episode"`` is SB3's Monitor
+    key). Stepping a finished episode raises ``RuntimeError``.
 
     ## Arguments
     ``scenario`` (name or :class:`~nmm_envs.task.scenario.Scenario`), ``backend``,
