@@ -19,7 +19,7 @@ __all__ = ["BatchContacts", "BatchState"]
 
 def _freeze(obj) -> None:
     for f in fields(obj):
-        v = getattr(obj, f.name)
+        v = object.__getattribute__(obj, f.name)
         if isinstance(v, np.ndarray):
             v.setflags(write=False)
 
@@ -66,7 +66,8 @@ class BatchState:
     ``singular`` (B, n) bool, ``arm_angles`` (B, n, k), ``joint_vel`` (B, n, m),
     ``object_pose``/``object_vel`` (B, 3), ``grasp_force`` (B, n, 3), ``internal_force``
     (B, n, 2), ``grasp_intact`` (B,) bool, ``contacts`` :class:`BatchContacts`. Units as in
-    ``TeamState``.
+    ``TeamState``. A world may pass ``joint_vel`` as a callable: it is evaluated (once) when
+    the field is first read, so batches that never read it do not pay for it.
     """
 
     time: np.ndarray
@@ -92,6 +93,14 @@ class BatchState:
 
     def __post_init__(self) -> None:
         _freeze(self)
+
+    def __getattribute__(self, name):
+        value = object.__getattribute__(self, name)
+        if name == "joint_vel" and callable(value):  # computed on first read (ideal backend)
+            value = np.asarray(value())
+            value.setflags(write=False)
+            object.__setattr__(self, "joint_vel", value)
+        return value
 
     @property
     def num_envs(self) -> int:

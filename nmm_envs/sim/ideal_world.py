@@ -129,43 +129,62 @@ def heading_step(heading, base_vel, base_acc, duration: float, lookahead: float,
     d = float(lookahead)
     S = int(substeps)
     h = duration / S
+    k = h / (2.0 * d)
+    tm = (np.arange(S) + 0.5) * h  # sub-step midpoints
+    # beta = h / (2 d) * V(midpoint), (S, n), in real arithmetic (cheaper than complex here)
+    br = k * (v0[:, 0][None, :] + tm[:, None] * u[:, 0][None, :])
+    bi = k * (v0[:, 1][None, :] + tm[:, None] * u[:, 1][None, :])
+    # the commutator term: Im(U conj(V(s))) does not depend on s
+    kappa = (h**3 / (24.0 * d * d)) * (u[:, 1] * v0[:, 0] - u[:, 0] * v0[:, 1])  # (n,)
+    s2 = br * br + bi * bi - kappa[None, :] ** 2  # Omega^2 = s2 * I
+    # c = cosh(sqrt(s2)) (cos(sqrt(-s2)) for s2 < 0) and g = sinh(r) / r (sin(r) / r), both
+    # entire functions of s2: their Taylor series to s2^3 are exact to rounding for |s2| <=
+    # 2.5e-3 (the next terms are below 1e-15); larger arguments use the closed forms
+    c = 1.0 + s2 * (1.0 / 2 + s2 * (1.0 / 24 + s2 * (1.0 / 720)))
+    g = 1.0 + s2 * (1.0 / 6 + s2 * (1.0 / 120 + s2 * (1.0 / 5040)))
+    big = np.abs(s2) > 2.5e-3
+    if big.any():
+        sb = s2[big]
+        r = np.sqrt(np.abs(sb))
+        grow = sb >= 0
+        c[big] = np.where(grow, np.cosh(r), np.cos(r))
+        g[big] = np.where(grow, np.sinh(r), np.sin(r)) / r
+    # propagator [[A, B], [conj B, conj A]] of each sub-step
+    A = np.empty(s2.shape, dtype=complex)
+    A.real, A.imag = c, g * kappa[None, :]
+    B = np.empty(s2.shape, dtype=complex)
+    B.real, B.imag = g * br, g * bi
     V0 = v0[:, 0] + 1j * v0[:, 1]
     U = u[:, 0] + 1j * u[:, 1]
-    tm = (np.arange(S) + 0.5) * h
-    vm = V0[None, :] + tm[:, None] * U[None, :]  # (S, n), velocity at the sub-step midpoints
-    beta = (h / (2.0 * d)) * vm
-    # the commutator term: Im(U conj(V(s))) does not depend on s
-    kappa = (h**3 / (24.0 * d * d)) * (U * np.conj(V0)).imag  # (n,)
-    s2 = beta.real**2 + beta.imag**2 - kappa[None, :] ** 2  # Omega^2 = s2 * I
-    r = np.sqrt(np.abs(s2))
-    small = r < 1e-3
-    rs = np.where(small, 1.0, r)
-    grow = s2 >= 0
-    c = np.where(grow, np.cosh(r), np.cos(r))
-    series = 1.0 + s2 / 6.0 + s2 * s2 / 120.0
-    g = np.where(small, series, np.where(grow, np.sinh(rs), np.sin(rs)) / rs)
-    # propagator [[A, B], [conj B, conj A]] of each sub-step
-    A = c + 1j * g * kappa[None, :]
-    B = g * beta
-    # an upper bound of int |V| / d over the whole period decides whether the composed
-    # propagator can be applied at once (the heading change it gives is known modulo 4 pi)
+    # an upper bound of int |V| / d over the whole period decides, robot by robot, whether the
+    # composed propagator can be applied at once (the heading change it gives is known modulo
+    # 4 pi) or the sub-steps must be applied one by one (very fast bases)
     bound = (duration / d) * (np.abs(V0) + np.abs(U) * duration)
-    if np.all(bound < 6.0):
-        while A.shape[0] > 1:  # pairwise product, later sub-steps on the left
-            a0, b0, a1, b1 = A[0:-1:2], B[0:-1:2], A[1::2], B[1::2]
-            na = a1 * a0 + b1 * np.conj(b0)
-            nb = a1 * b0 + b1 * np.conj(a0)
-            if A.shape[0] % 2:
-                na = np.concatenate([na, A[-1:]])
-                nb = np.concatenate([nb, B[-1:]])
-            A, B = na, nb
-        q = A[0] + B[0] * np.exp(-1j * phi)
-        return phi + 2.0 * np.angle(q)
-    for j in range(S):  # very fast bases: apply the sub-steps one by one
-        q = A[j] + B[j] * np.exp(-1j * phi)
-        phi = phi + 2.0 * np.angle(q)
-    return phi
+    slow = bound < 6.0
+    if slow.all():
+        return phi + 2.0 * np.angle(_composed(A, B, phi))
+    out = phi.copy()
+    if slow.any():
+        out[slow] = phi[slow] + 2.0 * np.angle(_composed(A[:, slow], B[:, slow], phi[slow]))
+    fast = ~slow
+    p, Af, Bf = phi[fast], A[:, fast], B[:, fast]
+    for j in range(S):
+        p = p + 2.0 * np.angle(Af[j] + Bf[j] * np.exp(-1j * p))
+    out[fast] = p
+    return out
 
+
+def _composed(A: np.ndarray, B: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """``q`` of the product of the sub-step propagators (S, m), later ones on the left."""
+    while A.shape[0] > 1:  # pairwise product
+        a0, b0, a1, b1 = A[0:-1:2], B[0:-1:2], A[1::2], B[1::2]
+        na = a1 * a0 + b1 * np.conj(b0)
+        nb = a1 * b0 + b1 * np.conj(a0)
+        if A.shape[0] % 2:
+            na = np.concatenate([na, A[-1:]])
+            nb = np.concatenate([nb, B[-1:]])
+        A, B = na, nb
+    return A[0] + B[0] * np.exp(-1j * phi)
 
 
 def _shared_key(cfg: WorldConfig) -> tuple:
@@ -386,21 +405,18 @@ class BatchIdealWorld:
         arm = model.inverse_kinematics(x_b.reshape(flat, 2), phi.ravel(), x_m.reshape(flat, 2),
                                        elbow=1.0)
         threshold = self.config.robot.singularity_threshold
+        flat_in = (axle.reshape(flat, 2), phi.ravel(), arm, x_b.reshape(flat, 2),
+                   v_b.reshape(flat, 2), v_m.reshape(flat, 2))
         if model.k == 2:
-            joint_vel, manip = self._arm_rates_2link(cos.ravel(), sin.ravel(), arm, axle, x_b,
-                                                     v_b, v_m)
-            low = manip < threshold
+            # manipulability |det J_arm| = l1 l2 |sin q2| in closed form; theta_dot is only
+            # read out (no observation uses it), so it is computed when first asked for
+            l1, l2 = self.config.robot.link_lengths
+            manip = np.abs(l1 * l2 * np.sin(arm[:, 1]))
+            joint_vel = _Lazy(lambda: self._joint_rates(flat_in, manip < threshold)
+                              .reshape(R, n, -1))
         else:
-            joint_vel, manip, low = None, None, np.ones(flat, dtype=bool)
-        if low.any():  # the model's damped inverse where the closed form does not hold
-            idx = np.nonzero(low)[0]
-            kin = model.kinematics(axle.reshape(flat, 2)[idx], phi.ravel()[idx], arm[idx],
-                                   np.zeros((len(idx), model.m)))
-            thd = model.joint_velocities(kin, v_m.reshape(flat, 2)[idx], v_b.reshape(flat, 2)[idx])
-            if joint_vel is None:
-                joint_vel, manip = thd, kin.manipulability
-            else:
-                joint_vel[idx], manip[idx] = thd, kin.manipulability
+            joint_vel, manip = self._model_rates(*flat_in)
+            joint_vel = joint_vel.reshape(R, n, -1)
         singular = self._reach_flag[rows] | (manip < threshold).reshape(R, n) | self.out_of_reach[
             rows]
         # object and grasp (envs whose grasp broke keep their dropped object where it lies)
@@ -418,7 +434,7 @@ class BatchIdealWorld:
         contacts = batch_contacts(self, rows, axle, phi, arm.reshape(R, n, -1), x_m, x_b, pose,
                                   intact)
         return dict(axle_pos=axle, yaw_rate=yaw_rate, arm_angles=arm.reshape(R, n, -1),
-                    joint_vel=joint_vel.reshape(R, n, -1), singular=singular, object_pose=pose,
+                    joint_vel=joint_vel, singular=singular, object_pose=pose,
                     object_vel=obj_vel, grasp_force=force, internal_force=internal,
                     peak_grasp_force=np.linalg.norm(force, axis=2), contacts=contacts)
 
@@ -436,6 +452,22 @@ class BatchIdealWorld:
             for f in ("base_obstacle", "base_base", "arm_obstacle", "object_obstacle", "substeps")
         ))
         self._out = new
+
+    def _model_rates(self, axle, phi, arm, x_b, v_b, v_m):
+        """theta_dot (m, k+2) and manipulability (m,) from the nominal model (damped inverse)."""
+        model = self.model
+        kin = model.kinematics(axle, phi, arm, np.zeros((len(phi), model.m)))
+        return model.joint_velocities(kin, v_m, v_b), kin.manipulability
+
+    def _joint_rates(self, flat_in, low: np.ndarray) -> np.ndarray:
+        """theta_dot of two-link arms: closed form, the model's damped inverse where ``low``."""
+        axle, phi, arm, x_b, v_b, v_m = flat_in
+        thd, _ = self._arm_rates_2link(np.cos(phi), np.sin(phi), arm, axle, x_b, v_b, v_m)
+        if low.any():
+            idx = np.nonzero(low)[0]
+            thd[idx] = self._model_rates(axle[idx], phi[idx], arm[idx], x_b[idx], v_b[idx],
+                                         v_m[idx])[0]
+        return thd
 
     def _arm_rates_2link(self, cos, sin, arm, axle, x_b, v_b, v_m):
         """theta_dot (R n, 4) and manipulability (R n,) of two-link arms, in closed form.
@@ -496,7 +528,19 @@ class BatchIdealWorld:
         self._closed = True
 
 
-def _set_rows(arr: np.ndarray, rows, value) -> np.ndarray:
+class _Lazy:
+    """An array computed on first use (``BatchState`` evaluates it when the field is read)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __call__(self) -> np.ndarray:
+        return self.fn()
+
+
+def _set_rows(arr, rows, value) -> np.ndarray:
+    arr = arr() if isinstance(arr, _Lazy) else arr
+    value = value() if isinstance(value, _Lazy) else value
     out = arr.copy()
     out[rows] = value
     return out
