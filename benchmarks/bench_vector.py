@@ -1,7 +1,7 @@
 """Throughput of the natively batched env (ideal backend) against VMAS, in the same run.
 
 Random actions; observations, rewards and auto-reset included. For each batch size B:
-agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 8
+agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 16
 agents (a different instance per env), bytes of env state per env (the core's arrays after a
 step, measured with ``tracemalloc``), and, when ``vmas`` is installed (``pip install vmas``),
 VMAS's ``transport`` scenario with 3 agents at the same B (``torch.set_num_threads(1)``,
@@ -118,7 +118,7 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
-    p.add_argument("--kinds", nargs="+", default=["example_a", "procedural_n5", "procedural_n8"])
+    p.add_argument("--kinds", nargs="+", default=["example_a", "procedural_n5", "procedural_n16"])
     args = p.parse_args(argv)
     rows = []
     jobs = [(k, B) for B in args.batches for k in args.kinds + ["vmas"]]

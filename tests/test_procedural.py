@@ -161,7 +161,7 @@ def test_options_start_velocity_and_sigma_noise():
 
 
 @pytest.mark.parametrize("overrides", [
-    dict(n_robots=1), dict(n_robots=9), dict(n_robots=(3, 2)), dict(n_robots=2.5),
+    dict(n_robots=1), dict(n_robots=17), dict(n_robots=(3, 2)), dict(n_robots=2.5),
     dict(speed=(-0.1, 0.2)), dict(speed=(0.3, 0.2)), dict(n_obstacles=(-1, 2)),
     dict(n_segments=(0, 3)), dict(turn_deg=(-5.0, 10.0)), dict(path_length=(5.0, 10.0)),
     dict(graphs=("star",)), dict(graphs=()), dict(graphs=("full", "mesh")),
@@ -192,3 +192,26 @@ def test_start_state_needs_no_adjustment_by_the_world():
         placed = place_team(sc.world_config(), sc.team_init(), True)
         assert not placed.adjustments
         np.testing.assert_allclose(placed.ee_pos, sc.ee_init, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_sixteen_robot_teams_meet_the_guarantees_and_the_dmpc_delivers():
+    import warnings
+
+    from nmm_envs.envs.coop_transport import CoopTransportEnv
+    from policies.dmpc import DistributedMPC
+
+    for seed in range(3):
+        sc = procedural(seed, n_robots=16)
+        assert sc.n_robots == 16
+        c = clearances(sc)
+        assert np.all(c.shrunk >= 0) and np.all(c.ee > 0)
+    env = CoopTransportEnv(procedural(0, n_robots=16), backend="ideal")
+    obs, _ = env.reset(seed=0)
+    pol = DistributedMPC.from_env(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        while env.agents:
+            obs, _, _, _, info = env.step(pol.act(obs))
+    summary = info["nmm_0"]["episode_summary"]
+    assert summary["delivered"] and summary["collision_steps"] == 0

@@ -4,7 +4,7 @@
 :func:`sample_scenario` (Generator -> draw, for training); same seed and config, same scenario.
 Random (ranges are :class:`ProceduralConfig`'s defaults):
 
-* **team, graph**: n in 2..8 (or fixed); graph from ``("full", "ring", "line")``.
+* **team, graph**: n in 2..8 by default, up to 16 on request (or fixed); graph from ``("full", "ring", "line")``.
 * **baseline**: a :class:`~.baseline.PolylineBaseline` from the origin, first heading uniform in
   [-pi, pi), 2-5 segments (>= 4 m each, 16-36 m in all), corners turning 5-35 deg (random
   sign) smoothed over 3 m; speed 0.15-0.25 m per unit sigma (with ``v_s = 1 /s``, m/s).
@@ -47,7 +47,7 @@ from .geometry import Boxes, predict_detections
 from .scenario import GRAPHS, Scenario, TransformSpec
 from .virtual_structure import FormationTransform, VirtualStructure, reference_nodes
 
-__all__ = ["BASE_RADIUS", "FOOTPRINT", "MAX_TURN_RATIO", "Clearances", "ProceduralConfig",
+__all__ = ["BASE_RADIUS", "FOOTPRINT", "MAX_ROBOTS", "MAX_TURN_RATIO", "Clearances", "ProceduralConfig",
            "clearances", "procedural", "sample_scenario"]
 
 FOOTPRINT = (-0.41, 0.15, -0.30, 0.30)
@@ -56,6 +56,8 @@ BASE_RADIUS = 0.32
 """Radius (m) of the disc around a base node that must also clear every obstacle when shrunk."""
 MAX_TURN_RATIO = 0.8
 """Bound on ``|curvature| * |base offset|``: every base node keeps >= 20% of the path speed."""
+MAX_ROBOTS = 16
+"""Largest team of the family (the default range stays 2..8; ask for up to 16 explicitly)."""
 _FC = (FOOTPRINT[0] + FOOTPRINT[1]) / 2  # footprint centre ahead of the node
 _FH = np.array([(FOOTPRINT[1] - FOOTPRINT[0]) / 2, (FOOTPRINT[3] - FOOTPRINT[2]) / 2])
 
@@ -96,7 +98,7 @@ class ProceduralConfig:
     Parameters
     ----------
     n_robots : int or (int, int)
-        Team size, or an inclusive range (within 2..8).
+        Team size, or an inclusive range (within 2..16; default 2..8).
     n_segments, turn_deg : (int, int), (float, float)
         Inclusive range of polyline segment counts; magnitude of each corner's turn (deg,
         0..60, random sign).
@@ -177,7 +179,7 @@ class ProceduralConfig:
     def __post_init__(self) -> None:
         set_, n = object.__setattr__, self.n_robots
         n = (n, n) if isinstance(n, (int, np.integer)) and not isinstance(n, bool) else n
-        set_(self, "n_robots", _pair("n_robots", n, 2, 8, integer=True))
+        set_(self, "n_robots", _pair("n_robots", n, 2, MAX_ROBOTS, integer=True))
         for name, lo, hi, integer in _PAIRS:
             set_(self, name, _pair(name, getattr(self, name), lo, hi, integer))
         g = (self.graphs,) if isinstance(self.graphs, str) else tuple(self.graphs)
