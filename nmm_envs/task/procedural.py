@@ -4,7 +4,8 @@
 :func:`sample_scenario` (Generator -> draw, for training); same seed and config, same scenario.
 Random (ranges are :class:`ProceduralConfig`'s defaults):
 
-* **team, graph**: n in 2..8 by default, up to 16 on request (or fixed); graph from ``("full", "ring", "line")``.
+* **team, graph**: n in 2..8 by default, up to 16 on request (or fixed); graph from
+  ``("full", "ring", "line")``.
 * **baseline**: a :class:`~.baseline.PolylineBaseline` from the origin, first heading uniform in
   [-pi, pi), 2-5 segments (>= 4 m each, 16-36 m in all), corners turning 5-35 deg (random
   sign) smoothed over 3 m; speed 0.15-0.25 m per unit sigma (with ``v_s = 1 /s``, m/s).
@@ -47,7 +48,8 @@ from .geometry import Boxes, predict_detections
 from .scenario import GRAPHS, Scenario, TransformSpec
 from .virtual_structure import FormationTransform, VirtualStructure, reference_nodes
 
-__all__ = ["BASE_RADIUS", "FOOTPRINT", "MAX_ROBOTS", "MAX_TURN_RATIO", "Clearances", "ProceduralConfig",
+__all__ = ["BASE_RADIUS", "FOOTPRINT", "MAX_ROBOTS", "MAX_TURN_RATIO", "Clearances",
+           "ProceduralConfig",
            "clearances", "procedural", "sample_scenario"]
 
 FOOTPRINT = (-0.41, 0.15, -0.30, 0.30)
