@@ -7,7 +7,9 @@ internal force, steps, failure), the controller's compute time per step (time sp
 ``policy.act``: mean and 95th percentile, seconds), the episode's wall time, and the keys that
 identify it (suite version, policy and its fingerprint, task and its fingerprint, seed).
 
-Episodes run in local processes (``workers`` > 1, :class:`~concurrent.futures.
+Episodes of ideal-backend tasks run batched: all missing episodes of one (policy, task) in
+one :class:`~nmm_envs.envs.vector.BatchTransportEnv` (:mod:`baselines.batch_eval`). Episodes
+(or batches) run in local processes (``workers`` > 1, :class:`~concurrent.futures.
 ProcessPoolExecutor` with the ``spawn`` start method), in this process (``workers=1``), or as
 Ray tasks (``ray_address``). The process that runs an episode writes its record to the cache
 at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
@@ -231,13 +233,26 @@ class Cache:
         return p
 
 
-def _run_and_store(runner, job: Job, suite: Suite, key: dict, cache_root) -> dict:
-    """Run one episode and, with a cache, write its sealed record there at once (in the worker,
-    so that a killed parent loses only the episodes in flight). Returns the record."""
-    rec = seal(_record(job, suite, key, runner(job.policy, job.task, job.seed)), key)
-    if cache_root is not None:
-        Cache(cache_root).store(job, suite, rec)
-    return rec
+def _run_and_store(runner, jobs, suite: Suite, keys, cache_root, batched: bool) -> list[dict]:
+    """Run the episodes ``jobs`` (one, or all of one (policy, task) with ``batched``) and, with
+    a cache, write their sealed records there at once (in the worker, so that a killed parent
+    loses only the episodes in flight). Returns the records.
+
+    ``runner(spec, task, seed) -> dict``, or with ``batched``
+    ``runner(spec, task, seeds) -> list of dict`` (:func:`baselines.batch_eval.run_batch`).
+    """
+    job0 = jobs[0]
+    if batched:
+        results = runner(job0.policy, job0.task, [j.seed for j in jobs])
+    else:
+        results = [runner(j.policy, j.task, j.seed) for j in jobs]
+    recs = []
+    for job, key, result in zip(jobs, keys, results, strict=True):
+        rec = seal(_record(job, suite, key, result), key)
+        if cache_root is not None:
+            Cache(cache_root).store(job, suite, rec)
+        recs.append(rec)
+    return recs
 
 
 def _worker_init(parent: int) -> None:
@@ -337,24 +352,28 @@ def _ray_run(items, address, on_done) -> None:
         except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, ValueError, ...
             raise RayUnavailable(f"cannot connect to Ray at {address!r}: {exc}") from exc
     remote = ray.remote(num_cpus=1)(_run_and_store)
-    refs = {remote.remote(*args): job for job, args in items}
+    refs = {remote.remote(*args): group for group, args in items}
     pending = list(refs)
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
         for r in done:
-            job = refs[r]
+            group = refs[r]
             try:
                 result = ray.get(r)
             except Exception as exc:  # noqa: BLE001 - re-raised with the episode's identity
                 for p in pending:
                     ray.cancel(p)
-                raise EpisodeError(_where(job, exc)) from exc
-            on_done(job, result)
+                raise EpisodeError(_where(group, exc)) from exc
+            for job, rec in zip(group, result, strict=True):
+                on_done(job, rec)
 
 
-def _where(job: Job, exc: BaseException) -> str:
+def _where(group, exc: BaseException) -> str:
+    job = group[0]
+    seeds = ", ".join(str(j.seed) for j in group)
+    what = "episode" if len(group) == 1 else "batched episodes"
     return (
-        f"episode (policy {job.policy.name!r}, task {job.task.task_id!r}, seed {job.seed}) "
+        f"{what} (policy {job.policy.name!r}, task {job.task.task_id!r}, seed {seeds}) "
         f"failed: {type(exc).__name__}: {exc}"
     )
 
@@ -368,6 +387,7 @@ def evaluate(
     ray_address: str | None = None,
     progress: bool = True,
     runner=run_episode,
+    batch_runner="default",
 ) -> list[dict]:
     """Evaluate every policy on every episode of ``suite``; the records in a fixed order.
 
@@ -389,6 +409,11 @@ def evaluate(
     runner : callable
         ``runner(spec, task, seed) -> dict`` (default :func:`run_episode`); must be picklable
         for worker processes and Ray.
+    batch_runner : callable or None
+        ``batch_runner(spec, task, seeds) -> list of dict`` for ideal-backend tasks: all
+        missing episodes of one (policy, task) in one batched env (default
+        :func:`baselines.batch_eval.run_batch` when ``runner`` is the default; None runs every
+        episode on its own).
 
     Returns
     -------
@@ -406,6 +431,10 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
+    if batch_runner == "default":
+        from .batch_eval import run_batch
+
+        batch_runner = run_batch if runner is run_episode else None
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -469,7 +498,7 @@ def evaluate(
                         others.append(i)
                         continue
                 mine.append(i)
-            items = [(jobs[i], (runner, jobs[i], suite, keys[i], cache_root)) for i in mine]
+            items = _items(mine, jobs, keys, suite, cache_root, runner, batch_runner)
             _execute(items, workers, ray_address, done)
             waiting, first = others, False
             if waiting:
@@ -479,6 +508,24 @@ def evaluate(
             claims.release_all()
         bar.close()
     return [records[i] for i in range(len(jobs))]
+
+
+def _items(todo, jobs, keys, suite, cache_root, runner, batch_runner) -> list:
+    """(jobs, args of :func:`_run_and_store`) work items: ideal-backend episodes of one
+    (policy, task) together (with a ``batch_runner``), every other episode on its own."""
+    groups: dict = {}
+    items = []
+    for i in todo:
+        job = jobs[i]
+        if batch_runner is not None and job.task.backend == "ideal":
+            groups.setdefault((job.policy.name, job.task.task_id), []).append(i)
+        else:
+            items.append(([job], (runner, [job], suite, [keys[i]], cache_root, False)))
+    for idx in groups.values():
+        group = [jobs[i] for i in idx]
+        items.append((group, (batch_runner, group, suite, [keys[i] for i in idx], cache_root,
+                              True)))
+    return items
 
 
 def _unsealed(record: dict) -> dict:
@@ -494,12 +541,13 @@ def _execute(items, workers: int, ray_address, done) -> None:
     if ray_address is not None:
         _ray_run(items, ray_address, done)
     elif workers == 1 or len(items) <= 1:
-        for job, args in items:
+        for group, args in items:
             try:
-                rec = _run_and_store(*args)
+                recs = _run_and_store(*args)
             except Exception as exc:
-                raise EpisodeError(_where(job, exc)) from exc
-            done(job, rec)
+                raise EpisodeError(_where(group, exc)) from exc
+            for job, rec in zip(group, recs, strict=True):
+                done(job, rec)
     else:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
@@ -508,15 +556,16 @@ def _execute(items, workers: int, ray_address, done) -> None:
             initializer=_worker_init,
             initargs=(os.getpid(),),
         ) as pool:
-            futures = {pool.submit(_run_and_store, *args): job for job, args in items}
+            futures = {pool.submit(_run_and_store, *args): group for group, args in items}
             try:
                 for fut in as_completed(futures):
-                    job = futures[fut]
+                    group = futures[fut]
                     try:
-                        rec = fut.result()
+                        recs = fut.result()
                     except Exception as exc:
-                        raise EpisodeError(_where(job, exc)) from exc
-                    done(job, rec)
+                        raise EpisodeError(_where(group, exc)) from exc
+                    for job, rec in zip(group, recs, strict=True):
+                        done(job, rec)
             except BaseException:
                 for f in futures:
                     f.cancel()

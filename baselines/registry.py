@@ -149,29 +149,49 @@ class PolicySpec:
 
 
 def _local_deps(path: Path) -> set[Path]:
-    """``path`` and the modules of its own package it imports, transitively (by the AST)."""
-    pkg_dir, pkg = path.parent, path.parent.name
-    seen, todo = set(), [path]
+    """``path`` and the modules of its own top-level package it imports, transitively (by the
+    AST): absolute (``from policies.x import``) and relative (``from .x import``, resolved
+    against the importing file's folder) imports; an import of a sub-package brings in all of
+    its modules."""
+    root = path.parent
+    pkg = root.name
+    seen: set[Path] = set()
+    todo = [path]
     while todo:
         p = todo.pop()
-        if p in seen or not p.is_file():
+        if p in seen:
+            continue
+        if p.is_dir():
+            todo += sorted(p.rglob("*.py"))
+            continue
+        if not p.is_file():
             continue
         seen.add(p)
         for node in ast.walk(ast.parse(p.read_text(), str(p))):
             if not isinstance(node, ast.ImportFrom):
                 continue
-            parts = (node.module or "").split(".") if node.module else []
+            parts = node.module.split(".") if node.module else []
             if node.level == 0:
                 if not parts or parts[0] != pkg:
                     continue
-                parts = parts[1:]
-            elif node.level > 1:
-                continue
-            if parts:
-                todo.append(pkg_dir.joinpath(*parts).with_suffix(".py"))
-            else:  # from . import a, b
-                todo += [pkg_dir / f"{a.name}.py" for a in node.names]
+                base, parts = root, parts[1:]
+            else:
+                base = p.parent
+                for _ in range(node.level - 1):
+                    base = base.parent
+                if root not in (base, *base.parents):
+                    continue  # above the package
+            target = base.joinpath(*parts)
+            if not parts:  # from . import a, b
+                todo += [_module_or_package(base / a.name) for a in node.names]
+            else:
+                todo.append(_module_or_package(target))
     return seen
+
+
+def _module_or_package(p: Path) -> Path:
+    """``p.py`` if it exists, else the folder ``p`` (a sub-package: all of its modules)."""
+    return p.with_suffix(".py") if p.with_suffix(".py").is_file() else p
 
 
 def _reference_fingerprint(name: str) -> str:

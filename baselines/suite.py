@@ -141,6 +141,19 @@ class Task:
             init_noise=self.init_noise,
         )
 
+    def make_batch_env(self, num_envs: int):
+        """A fresh :class:`~nmm_envs.envs.vector.BatchTransportEnv` of ``num_envs`` copies of
+        this task (one per episode; reset with the episode seeds)."""
+        from nmm_envs.envs.vector import BatchTransportEnv
+
+        return BatchTransportEnv(
+            num_envs=num_envs,
+            scenario=self.build_scenario(),
+            backend=self.backend,
+            max_cycles=self.max_cycles,
+            init_noise=self.init_noise,
+        )
+
     def spec(self) -> dict:
         """A JSON-able description (part of every cache key)."""
         d = asdict(self)

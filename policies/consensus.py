@@ -167,7 +167,15 @@ class ConsensusPolicy(Policy):
         v_j = _neighbour_pair(nb, f"{part}_v")
         e_j = x_j - refs.pos[:, rows, others]
         if self.feedforward:
-            d_j = v_j - refs.vel[:, rows, others]
+            # a neighbour's path-parameter rate is not observed: assume it equals one's own,
+            # read off one's own served reference velocity along dGamma/dsigma (refs are built
+            # at v_s, so refs.vel / v_s is dGamma/dsigma)
+            own = refs.vel[:, i_idx, i_idx]  # (B, n, 2) at v_s
+            served = o[f"{part}_ref_vel"][:, :, 0]
+            norm2 = np.sum(own * own, axis=-1)
+            ratio = np.where(norm2 > 0, np.sum(served * own, axis=-1) / np.where(
+                norm2 > 0, norm2, 1.0), 1.0)  # own rate / v_s
+            d_j = v_j - refs.vel[:, rows, others] * ratio[..., None, None]
         else:
             d_j = v_j
         disagreement = (e[:, :, None] - e_j) + self.g * (damped[:, :, None] - d_j)
@@ -184,9 +192,10 @@ class FeedforwardConsensusPolicy(ConsensusPolicy):
 
     Agent i observes its own served reference velocity (the derivative of its node's position,
     eq. 27's correction included) but not a neighbour's path-parameter rate, so a neighbour's
-    reference velocity ``v_rj`` is rebuilt at the nominal rate ``v_s``; the two agree wherever
-    eq. 27's correction is off (Example A's default) and differ by the neighbour's correction
-    otherwise.
+    reference velocity is rebuilt as ``v_rj = dGamma_j/dsigma * sigma_dot_i``: at the agent's
+    own rate (read off its served reference velocity along ``dGamma_i/dsigma``), exact wherever
+    eq. 27's correction is off (Example A's default: every rate is ``v_s``) and a good guess
+    where the path parameters move together.
     """
 
     name = "consensus_ff"

@@ -82,12 +82,6 @@ from nmm_envs.envs.observation import NEIGHBOUR_FIELDS
 
 from .base import Policy
 
-# the GPNN modules are imported one by one so that the leaderboard's source fingerprint of
-# this policy (baselines.registry, which follows ``from .x.y import`` lines) covers each of them
-from .gpnn._linalg import _cholesky  # noqa: F401
-from .gpnn.active_set import jump  # noqa: F401
-from .gpnn.integrate import integrate  # noqa: F401
-from .gpnn.prepare import PreparedQP  # noqa: F401
 from .gpnn.results import kkt_residual
 from .gpnn.solver import GPNNSolver
 from .mpc_matrices import MPCDesign, TangentTerms, error_bounds, weight

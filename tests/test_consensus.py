@@ -29,7 +29,7 @@ def _hand_law(env, feedforward):
     k_p, k_d, g, c = GAINS["k_p"], GAINS["k_d"], GAINS["g"], GAINS["coupling"]
     out = np.zeros((3, 4))
     # agent i observes its own served reference velocity, but not a neighbour's path-parameter
-    # rate: the feedforward law rebuilds a neighbour's reference velocity at the nominal v_s
+    # rate: the feedforward law rebuilds a neighbour's reference velocity at its own rate
     nominal = {
         "ee": VirtualStructure(sc.baseline, sc.ee_offsets, sc.v_s).nodes(refs.sigma_ee).vel,
         "base": VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s).nodes(
@@ -41,8 +41,10 @@ def _hand_law(env, feedforward):
     ):
         e = pos - ref.pos
         d = vel - ref.vel if feedforward else vel
-        d_nb = vel - nominal[part] if feedforward else vel
         for i in range(3):
+            nom = nominal[part]
+            ratio = float(ref.vel[i] @ nom[i] / (nom[i] @ nom[i]))  # own rate / v_s
+            d_nb = vel - nom * ratio if feedforward else vel
             u = -k_p * e[i] - k_d * d[i]
             for j in range(3):
                 if adj[i, j]:

@@ -16,6 +16,7 @@ import pytest
 from scipy.stats import trim_mean
 
 from baselines import evaluate as ev
+from baselines.batch_eval import run_batch
 from baselines import leaderboard, registry
 from baselines.registry import PolicyError, PolicySpec, resolve
 from baselines.stats import aggregate, episode_score
@@ -46,8 +47,43 @@ def specs():
 
 @pytest.fixture(scope="module")
 def records(mini, specs, tmp_path_factory):
+    """Every episode run on its own (the reference the batched path is compared with)."""
     cache = tmp_path_factory.mktemp("cache")
-    return ev.evaluate(specs, mini, workers=1, cache_dir=cache, progress=False)
+    return ev.evaluate(specs, mini, workers=1, cache_dir=cache, progress=False,
+                       batch_runner=None)
+
+
+NUMERIC = ("rms_ee_err", "rms_base_err", "rms_ee_vel_err", "rms_base_vel_err", "rms_sync_err",
+           "rms_formation_err", "saturation_fraction", "peak_abs_u", "peak_internal_force")
+
+
+def test_batched_episodes_equal_single_episodes_and_resume(mini, specs, records, tmp_path):
+    calls = []
+
+    def batch(spec, task, seeds):
+        calls.append((spec.name, task.task_id, tuple(seeds)))
+        return run_batch(spec, task, seeds)
+
+    cache = tmp_path / "cache"
+    out = ev.evaluate(specs, mini, workers=1, cache_dir=cache, progress=False,
+                      batch_runner=batch)
+    # one batched call per (policy, task), holding all of its episodes
+    assert sorted(calls) == sorted((s.name, t.task_id, tuple(t.episode_seeds))
+                                   for s in specs for t in mini.tasks)
+    for a, b in zip(out, records, strict=True):
+        assert (a["policy"], a["task"], a["seed"]) == (b["policy"], b["task"], b["seed"])
+        assert a["delivered"] == b["delivered"] and a["steps"] == b["steps"]
+        assert a["failure"] == b["failure"]
+        for k in NUMERIC:
+            assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), k
+    # a missing episode is recomputed alone, the rest comes from the cache
+    victim = sorted(cache.rglob("*.json"))[0]
+    victim.unlink()
+    calls.clear()
+    again = ev.evaluate(specs, mini, workers=1, cache_dir=cache, progress=False,
+                        batch_runner=batch)
+    assert len(calls) == 1 and len(calls[0][2]) == 1
+    assert strip_timing(again) == strip_timing(out)
 
 
 class Counter:

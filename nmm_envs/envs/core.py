@@ -106,10 +106,15 @@ class TransportCore:
         """Episode length of every env, steps (B,)."""
         return self._max_cycles
 
-    def seed(self, seed: int | None) -> None:
-        """Env b's generator from ``seed + b`` (fresh entropy for None)."""
-        for b in range(self.num_envs):
-            self._rngs[b] = seeding.np_random(None if seed is None else seed + b)[0]
+    def seed(self, seed) -> None:
+        """Env b's generator from ``seed + b`` (an int), ``seed[b]`` (a sequence of B ints) or
+        fresh entropy (None)."""
+        if seed is None or isinstance(seed, (int, np.integer)):
+            seeds = [None if seed is None else int(seed) + b for b in range(self.num_envs)]
+        else:
+            seeds = [int(s) for s in seed]
+        for b, s in enumerate(seeds):
+            self._rngs[b] = seeding.np_random(s)[0]
 
     def _draw(self, b: int):
         """Env b's next scenario and start state, from its generator."""

@@ -69,6 +69,23 @@ def as_batch_actions(actions, B: int, agents: list[str]) -> np.ndarray:
     return arr
 
 
+def _seed_ok(s) -> bool:
+    return not isinstance(s, bool) and isinstance(s, (int, np.integer)) and s >= 0
+
+
+def _check_seeds(seed, B: int):
+    """A non-negative int, or a sequence of B of them (ValueError otherwise)."""
+    if _seed_ok(seed):
+        return int(seed)
+    if isinstance(seed, (list, tuple, np.ndarray)) and len(seed) == B and all(
+        _seed_ok(s) for s in seed
+    ):
+        return [int(s) for s in seed]
+    raise ValueError(
+        f"seed must be a non-negative int, a sequence of {B} of them, or None; got {seed!r}"
+    )
+
+
 def _numeric(value, name: str) -> np.ndarray:
     arr = np.asarray(value)
     if not (arr.dtype.kind in "fiu" and issubclass(arr.dtype.type, _REAL)):
@@ -92,6 +109,9 @@ class BatchTransportEnv:
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
+    action_format = "flat"
+    """Actions are arrays (B, n, 4) (or dicts of (B, 4)): what policies built from this env
+    return from :meth:`~policies.base.Policy.act_batch`."""
 
     def __init__(self, num_envs: int = 1, scenario="example_a", backend: str = "ideal",
                  render_mode=None, workers: int = 0, **kwargs):
@@ -125,12 +145,11 @@ class BatchTransportEnv:
         return self.core.scenarios[0]
 
     def reset(self, seed=None, options=None):
-        """Start every env; env b's generator is seeded ``seed + b``. Returns (obs, infos)."""
+        """Start every env; env b's generator is seeded ``seed + b`` (or ``seed[b]`` for a list
+        of B seeds, Gymnasium's vector convention). Returns (obs, infos)."""
         self._check_open()
         if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
-            self.core.seed(int(seed))
+            self.core.seed(_check_seeds(seed, self.num_envs))
         elif not self._started:
             self.core.seed(None)
         self.core.reset_envs(np.arange(self.num_envs))
