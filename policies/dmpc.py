@@ -81,7 +81,6 @@ import numpy as np
 from nmm_envs.envs.observation import NEIGHBOUR_FIELDS
 
 from .base import Policy
-
 from .gpnn.results import kkt_residual
 from .gpnn.solver import GPNNSolver
 from .mpc_matrices import MPCDesign, TangentTerms, error_bounds, weight

@@ -16,8 +16,8 @@ import pytest
 from scipy.stats import trim_mean
 
 from baselines import evaluate as ev
-from baselines.batch_eval import run_batch
 from baselines import leaderboard, registry
+from baselines.batch_eval import run_batch
 from baselines.registry import PolicyError, PolicySpec, resolve
 from baselines.stats import aggregate, episode_score
 from baselines.suite import SUITE_VERSION, Task, TaskError, get_suite
