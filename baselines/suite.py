@@ -1,9 +1,12 @@
-"""The versioned benchmark suite of the leaderboard: a fixed list of tasks and episode seeds.
+"""The versioned benchmark suites of the leaderboard: fixed lists of tasks and episode seeds.
 
-Suite ``default`` (``SUITE_VERSION = "v0"``), all on the PyBullet backend, full-length
-episodes (the scenario's ``max_cycles``: 10% beyond its nominal duration), 3 episodes per task
-(seeds 0, 1, 2), each episode's initial EE and base positions perturbed by ``init_noise =
-0.02`` m drawn from the episode seed (``env.reset(seed=...)``), so episodes differ:
+Suite ``default`` (``SUITE_VERSION = "v1"``), on the ``ideal`` backend, full-length episodes
+(the scenario's ``max_cycles``: 10% beyond its nominal duration), 30 episodes per task (seeds
+0..29), each episode's initial EE and base positions perturbed by ``init_noise = 0.02`` m drawn
+from the episode seed (``env.reset(seed=...)``), so episodes differ. A task's episodes run as
+one batched env (:mod:`baselines.batch_eval`). Suite ``pybullet`` holds the same tasks on the
+PyBullet backend (the product's physics) with 5 episodes each: the sim-to-sim check of a policy
+trained on the ideal model, run episode by episode in worker processes.
 
 ========================  ======  =========  ========  ========  ==================================
 task id                   robots  obstacles  graph     duration  scenario
@@ -18,17 +21,13 @@ task id                   robots  obstacles  graph     duration  scenario
 ========================  ======  =========  ========  ========  ==================================
 
 The procedural seeds were picked for short paths and varied team size, obstacle count and graph;
-each passes :func:`~nmm_envs.task.procedural.clearances` and the consensus reference policy
-delivers the object in all of them.
+each passes :func:`~nmm_envs.task.procedural.clearances`.
 
-Cost: one episode of every task is at most 6,731 control steps (about 6,100 for a policy that
-delivers everywhere; a failing one stops early), at 3-6 ms per PyBullet step (more robots, more
-time) plus the policy's own time. Measured on a 2-core machine (the suite of 3 episodes per
-task, no cache): zero, random, consensus and dmpc (72 episodes, 51,700 steps) take 223 s with
-1 worker and 118 s with 2 workers; adding the shipped PPO checkpoint, 138 s with 2 workers.
-``--quick`` caps every episode at ``QUICK_MAX_CYCLES`` steps and runs ``QUICK_EPISODES`` per task
-(about 15 s; no delivery is possible in a capped episode: use it to check a policy runs, not to
-rank).
+Cost: one episode of every task is at most 6,731 control steps. The default suite (30 episodes
+per task, batched) is 6 batched runs of at most 1,650 steps per policy; the ``pybullet`` suite
+runs 3-6 ms per PyBullet step plus the policy's own time per episode. ``--quick`` caps every
+episode at ``QUICK_MAX_CYCLES`` steps and runs ``QUICK_EPISODES`` per task (no delivery is
+possible in a capped episode: use it to check a policy runs, not to rank).
 
 Suite ``mini`` (for tests): two of the tasks on the ``ideal`` backend, 2 episodes each,
 40 steps.
@@ -54,7 +53,7 @@ __all__ = [
     "get_suite",
 ]
 
-SUITE_VERSION = "v0"
+SUITE_VERSION = "v1"
 QUICK_MAX_CYCLES = 150
 """Step cap of ``--quick`` runs."""
 QUICK_EPISODES = 1
@@ -230,18 +229,23 @@ class Suite:
         }
 
 
-def _default() -> Suite:
-    return Suite(
-        "default",
-        (
-            Task("ExampleA-v0", "example_a"),
-            Task("ExampleB-v0", "example_b"),
-            Task("Procedural-n2-s7-v0", "procedural", 7, (("n_robots", 2),)),
-            Task("Procedural-n3-s0-v0", "procedural", 0, (("n_robots", 3),)),
-            Task("Procedural-n4-s1-v0", "procedural", 1, (("n_robots", 4),)),
-            Task("Procedural-n5-s2-v0", "procedural", 2, (("n_robots", 5), ("graphs", "full"))),
-        ),
+def _tasks(**kw) -> tuple[Task, ...]:
+    return (
+        Task("ExampleA-v0", "example_a", **kw),
+        Task("ExampleB-v0", "example_b", **kw),
+        Task("Procedural-n2-s7-v0", "procedural", 7, (("n_robots", 2),), **kw),
+        Task("Procedural-n3-s0-v0", "procedural", 0, (("n_robots", 3),), **kw),
+        Task("Procedural-n4-s1-v0", "procedural", 1, (("n_robots", 4),), **kw),
+        Task("Procedural-n5-s2-v0", "procedural", 2, (("n_robots", 5), ("graphs", "full")), **kw),
     )
+
+
+def _default() -> Suite:
+    return Suite("default", _tasks(backend="ideal", n_episodes=30))
+
+
+def _pybullet() -> Suite:
+    return Suite("pybullet", _tasks(backend="pybullet", n_episodes=5))
 
 
 def _mini() -> Suite:
@@ -255,11 +259,11 @@ def _mini() -> Suite:
     )
 
 
-SUITES = {"default": _default, "mini": _mini}
+SUITES = {"default": _default, "pybullet": _pybullet, "mini": _mini}
 
 
 def get_suite(name: str) -> Suite:
-    """The suite called ``name`` (``"default"`` or ``"mini"``)."""
+    """The suite called ``name`` (``"default"``, ``"pybullet"`` or ``"mini"``)."""
     if name not in SUITES:
         raise TaskError(f"unknown suite {name!r}; choose from {sorted(SUITES)}")
     return SUITES[name]()

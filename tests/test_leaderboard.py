@@ -102,14 +102,17 @@ class Counter:
 # -- suite and registry ---------------------------------------------------------------------
 def test_default_suite_is_fixed_and_valid():
     suite = get_suite("default")
-    assert suite.version == SUITE_VERSION and suite.key == "nmm_envs-default-v0"
+    assert suite.version == SUITE_VERSION and suite.key == "nmm_envs-default-v1"
     assert suite.task_ids[:2] == ["ExampleA-v0", "ExampleB-v0"]
     assert len(set(suite.task_ids)) == len(suite.tasks) == 6
     scenarios = [t.build_scenario() for t in suite.tasks]
     assert {sc.n_robots for sc in scenarios} == {2, 3, 4, 5}
     assert {sc.graph for sc in scenarios} == {"full", "ring", "line"}
     assert {len(sc.obstacles) for sc in scenarios} >= {0, 2, 3, 4}
-    assert all(t.backend == "pybullet" and t.n_episodes == 3 for t in suite.tasks)
+    assert all(t.backend == "ideal" and t.n_episodes >= 30 for t in suite.tasks)
+    pyb = get_suite("pybullet")  # the same tasks on the PyBullet backend (sim-to-sim)
+    assert pyb.task_ids == suite.task_ids and pyb.version == suite.version
+    assert all(t.backend == "pybullet" and t.n_episodes >= 5 for t in pyb.tasks)
     # same definition, same scenario (the procedural draws are fixed by their seeds)
     again = get_suite("default").tasks[4].build_scenario()
     np.testing.assert_array_equal(again.ee_offsets, scenarios[4].ee_offsets)
@@ -184,7 +187,7 @@ def test_cli_outputs_are_deterministic(tmp_path, capsys):
     a, b = (strip_timing(r) for r in runs)
     a["meta"].pop("workers"), b["meta"].pop("workers")
     assert a == b  # 1 worker in-process and 2 worker processes, separate caches
-    per = a["nmm_envs-mini-v0"]
+    per = a["nmm_envs-mini-v1"]
     assert set(per) == {"ExampleA-ideal-v0", "Procedural-n2-s7-ideal-v0"}
     cons = per["Procedural-n2-s7-ideal-v0"]["consensus"]
     zero = per["Procedural-n2-s7-ideal-v0"]["zero"]
@@ -193,7 +196,7 @@ def test_cli_outputs_are_deterministic(tmp_path, capsys):
     assert max(cons["rms_ee_err"]) < min(zero["rms_ee_err"])
     assert zero["peak_abs_u"] == [0.0, 0.0]
     assert [r["policy"] for r in a["aggregate"]["ranking"]] == ["consensus", "zero"]
-    t = runs[0]["nmm_envs-mini-v0"]["ExampleA-ideal-v0"]["consensus"]["act_time_mean_s"]
+    t = runs[0]["nmm_envs-mini-v1"]["ExampleA-ideal-v0"]["consensus"]["act_time_mean_s"]
     assert all(0 < x < 1 for x in t)
 
 
