@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import two_link
 from .robot import RobotParams
 
 __all__ = ["NominalModel", "Kinematics"]
@@ -308,14 +309,10 @@ class NominalModel:
         c, s = np.cos(heading), np.sin(heading)
         x = c * rel[:, 0] + s * rel[:, 1]
         y = -s * rel[:, 0] + c * rel[:, 1]
-        l1 = p.link_lengths[0]
-        l2 = float(sum(p.link_lengths[1:]))
-        cos_q2 = np.clip((x**2 + y**2 - l1**2 - l2**2) / (2 * l1 * l2), -1.0, 1.0)
-        q2 = elbow * np.arccos(cos_q2)
-        q1 = np.arctan2(y, x) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
         q = np.zeros((len(x), self.k))
-        q[:, 0] = np.arctan2(np.sin(q1), np.cos(q1))
-        q[:, 1] = q2
+        q[:, 0], q[:, 1] = two_link.inverse_kinematics(
+            x, y, p.link_lengths[0], float(sum(p.link_lengths[1:])), elbow
+        )
         return q
 
     def axle_from_base_point(self, base_pos, heading) -> np.ndarray:

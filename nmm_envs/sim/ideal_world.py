@@ -76,6 +76,7 @@ import math
 
 import numpy as np
 
+from . import two_link
 from .batch_state import BatchState
 from .config import TeamInit, WorldConfig
 from .dynamics import NominalModel
@@ -410,8 +411,7 @@ class BatchIdealWorld:
         if model.k == 2:
             # manipulability |det J_arm| = l1 l2 |sin q2| in closed form; theta_dot is only
             # read out (no observation uses it), so it is computed when first asked for
-            l1, l2 = self.config.robot.link_lengths
-            manip = np.abs(l1 * l2 * np.sin(arm[:, 1]))
+            manip = two_link.manipulability(arm[:, 1], *self.config.robot.link_lengths)
             joint_vel = _Lazy(lambda: self._joint_rates(flat_in, manip < threshold)
                               .reshape(R, n, -1))
         else:
@@ -460,49 +460,19 @@ class BatchIdealWorld:
         return model.joint_velocities(kin, v_m, v_b), kin.manipulability
 
     def _joint_rates(self, flat_in, low: np.ndarray) -> np.ndarray:
-        """theta_dot of two-link arms: closed form, the model's damped inverse where ``low``."""
+        """theta_dot of two-link arms: closed form (:func:`two_link.joint_rates`, equal to
+        :meth:`NominalModel.joint_velocities` away from singularities, where the model's
+        weighted inverse is the exact inverse), the model's damped inverse where ``low``."""
         axle, phi, arm, x_b, v_b, v_m = flat_in
-        thd, _ = self._arm_rates_2link(np.cos(phi), np.sin(phi), arm, axle, x_b, v_b, v_m)
+        rp = self.config.robot
+        l1, l2 = rp.link_lengths
+        thd = two_link.joint_rates(phi, arm, axle, x_b, v_b, v_m, l1, l2, self._d,
+                                   rp.wheel_radius, rp.half_track)
         if low.any():
             idx = np.nonzero(low)[0]
             thd[idx] = self._model_rates(axle[idx], phi[idx], arm[idx], x_b[idx], v_b[idx],
                                          v_m[idx])[0]
         return thd
-
-    def _arm_rates_2link(self, cos, sin, arm, axle, x_b, v_b, v_m):
-        """theta_dot (R n, 4) and manipulability (R n,) of two-link arms, in closed form.
-
-        Equal to :meth:`NominalModel.joint_velocities` wherever the arm is not singular (there
-        the model's weighted inverse is the exact inverse of the square Jacobian); the robots
-        below the singularity threshold get the model's damped inverse instead.
-        """
-        rp = self.config.robot
-        l1, l2 = rp.link_lengths
-        x_b, v_b, v_m = x_b.reshape(-1, 2), v_b.reshape(-1, 2), v_m.reshape(-1, 2)
-        axle = axle.reshape(-1, 2)
-        psi1 = np.arctan2(sin, cos) + arm[:, 0]
-        psi2 = psi1 + arm[:, 1]
-        e1 = l1 * np.stack([np.cos(psi1), np.sin(psi1)], axis=1)
-        e2 = l2 * np.stack([np.cos(psi2), np.sin(psi2)], axis=1)
-        tip = x_b + e1 + e2
-        v = cos * v_b[:, 0] + sin * v_b[:, 1]  # axle speed
-        w = (-sin * v_b[:, 0] + cos * v_b[:, 1]) / self._d  # yaw rate
-        r, b = rp.wheel_radius, rp.half_track
-        rel = tip - axle
-        # EE velocity with the arm joints locked, and the rest from the arm's 2x2 Jacobian
-        rhs_x = v_m[:, 0] - (v * cos - w * rel[:, 1])
-        rhs_y = v_m[:, 1] - (v * sin + w * rel[:, 0])
-        c1x, c1y = -(e1[:, 1] + e2[:, 1]), e1[:, 0] + e2[:, 0]  # perp(tip - shoulder)
-        c2x, c2y = -e2[:, 1], e2[:, 0]  # perp(tip - elbow)
-        det = c1x * c2y - c1y * c2x
-        manip = np.abs(det)
-        safe = np.where(det == 0.0, 1.0, det)
-        thd = np.empty((len(v), 4))
-        thd[:, 0] = (v + b * w) / r
-        thd[:, 1] = (v - b * w) / r
-        thd[:, 2] = (rhs_x * c2y - rhs_y * c2x) / safe
-        thd[:, 3] = (c1x * rhs_y - c1y * rhs_x) / safe
-        return thd, manip
 
     def state(self) -> BatchState:
         """The current read-out of every env."""

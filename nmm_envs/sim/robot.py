@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import two_link
+
 __all__ = ["ROBOT_COLORS", "RobotParams", "robot_urdf"]
 
 ROBOT_COLORS = (
@@ -207,15 +209,7 @@ class RobotParams:
         """
         ls = np.asarray(self.link_lengths)
         if len(ls) == 2:
-            l1, l2 = ls
-            s_min = self.singularity_threshold / (l1 * l2)
-            if s_min >= 1:
-                return (math.nan, math.nan)
-            c = math.sqrt(1.0 - s_min**2)
-            # |sin q2| >= s_min  <=>  |cos q2| <= c; rho^2 = l1^2 + l2^2 + 2 l1 l2 cos q2
-            lo = math.sqrt(max(l1**2 + l2**2 - 2 * l1 * l2 * c, 0.0))
-            hi = math.sqrt(l1**2 + l2**2 + 2 * l1 * l2 * c)
-            return (lo, hi)
+            return two_link.reach_interval(float(ls[0]), float(ls[1]), self.singularity_threshold)
         # more links: the outer links can fold back, the reach is wider; use a grid sweep of the
         # two outermost joints with the rest straight (a conservative inner estimate)
         inner = float(ls[:-1].sum())
