@@ -160,3 +160,19 @@ def test_feedforward_law_converges_on_example_a():
     assert err[settled].max() < 0.005  # m: it feeds v_r forward and converges
     assert summary["delivered"]
     assert np.all(np.isfinite(formation)) and max(formation[150:]) < 0.2
+
+
+@pytest.mark.parametrize("scenario", ["example_a", "example_b", "procedural:1"])
+@pytest.mark.parametrize("cls", [ConsensusPolicy, FeedforwardConsensusPolicy])
+def test_batched_actions_equal_single_env_actions_in_closed_loop(cls, scenario):
+    import nmm_envs
+
+    env = nmm_envs.make_env(scenario, num_envs=4, init_noise=0.05)
+    obs, _ = env.reset(seed=3)
+    pol = cls.from_env(env)
+    for _ in range(40):
+        act = pol.act_batch(obs)
+        single = np.stack([pol.act_array(team) for team in obs])
+        np.testing.assert_allclose(act, single, rtol=0, atol=1e-9)
+        obs, *_ = env.step(np.clip(act, -1, 1))
+    env.close()
