@@ -175,11 +175,11 @@ def run_episode(
             max_cycles=max_cycles,
             render_mode="rgb_array" if video is not None else None,
         )
-        obs, infos = env.reset(seed=0)
+        obs, _ = env.reset(seed=0)
     policy = make_policy(controller, env, **(policy_kwargs or {}))
     policy.reset(seed=0)
     trace = Trace(controller, scenario, backend, env.scenario.adjacency)
-    trace.summary["placement"] = infos["nmm_0"]["placement"]
+    trace.summary["placement"] = env.placement_adjustments
     u_max = env.scenario.u_max
     bar = tqdm(
         total=env.max_cycles,

@@ -171,11 +171,19 @@ def _progress_callback(total: int):
         """A tqdm bar over SB3 timesteps, with the running mean episode reward."""
 
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, unit="step", desc="train", dynamic_ncols=True)
+            # SB3 finishes the rollout that crosses ``total``: on-policy algorithms run whole
+            # rollouts of n_steps x num_envs, so the bar's total is rounded up to them
+            chunk = getattr(self.model, "n_steps", 1) * self.training_env.num_envs
+            done = self.model.num_timesteps
+            real = done + -(-(total - done) // chunk) * chunk if total > done else done
+            self.bar = tqdm(total=real, initial=done, unit="step", desc="train",
+                            dynamic_ncols=True)
             self._last_post = 0.0
 
         def _on_step(self) -> bool:
-            self.bar.update(self.training_env.num_envs)
+            if self.model.num_timesteps > self.bar.total:  # off-policy overrun: grow, never pass
+                self.bar.total = self.model.num_timesteps
+            self.bar.update(self.model.num_timesteps - self.bar.n)
             now = time.perf_counter()
             buf = self.model.ep_info_buffer
             if buf and now - self._last_post > 1.0:

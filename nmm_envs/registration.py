@@ -30,6 +30,8 @@ GYMNASIUM_IDS = {
     "nmm_envs/CentralExampleB-v0": {"scenario": "example_b"},
     "nmm_envs/CentralProcedural-v0": {"procedural": True},
 }
+"""Each Gymnasium id's keyword arguments: defaults for CentralCoopTransport-v0, fixed by the
+others (a contradicting keyword argument raises ``ValueError``)."""
 
 
 def register_all() -> None:
@@ -42,10 +44,19 @@ def register_all() -> None:
             if env_id not in registry:
                 pettingzoo.register(kind, env_id, entry_point=f"{module}:{attr}")
     for env_id, kwargs in GYMNASIUM_IDS.items():
-        if env_id not in gymnasium.registry:
+        if env_id in gymnasium.registry:
+            continue
+        if env_id == "nmm_envs/CentralCoopTransport-v0":
             gymnasium.register(
                 env_id,
                 entry_point="nmm_envs.envs.central:CentralTransportEnv",
                 vector_entry_point="nmm_envs.envs.vector:CentralVectorEnv",
                 kwargs=kwargs,
+            )
+        else:
+            gymnasium.register(
+                env_id,
+                entry_point="nmm_envs.envs.central:make_pinned",
+                vector_entry_point="nmm_envs.envs.central:make_pinned_vector",
+                kwargs={"_env_id": env_id, "_pinned": kwargs},
             )

@@ -6,7 +6,10 @@ acts on observations only: it never sees the simulator. Two calling conventions:
 * PettingZoo: ``act({agent: obs}) -> {agent: action}`` over the live agents' dicts;
 * stable-baselines3: ``predict(observation, state, episode_start, deterministic)`` with a batch
   of per-agent observations ``(batch, obs_size)``, the team's agents in index order (so the
-  batch is a multiple of the team size), returning flat actions ``(batch, 4)`` in [-1, 1].
+  batch is a multiple of the team size), returning flat actions ``(batch, 4)`` in [-1, 1];
+  also teams ``(B, n, obs_size) -> (B, n, 4)`` and the centralised view's joint observations
+  ``(n obs_size,) -> (4 n,)`` and ``(B, n obs_size) -> (B, 4 n)``. Any other shape (one
+  agent's observation of a larger team, a transposed batch) raises ``ValueError``.
 
 Actions are normalised accelerations (divide m/s^2 by the scenario's ``u_max``); ``act``
 returns them in the env's action format (``"dict"``: ``{"task": (2,), "null": (2,)}``, or
@@ -16,10 +19,12 @@ returns them in the env's action format (``"dict"``: ``{"task": (2,), "null": (2
 from __future__ import annotations
 
 import abc
+from collections.abc import Mapping
 
 import numpy as np
 
 from nmm_envs.envs.observation import ObservationLayout
+from nmm_envs.envs.options import real_vector
 from nmm_envs.task.scenario import Scenario
 
 __all__ = ["Policy", "ZeroPolicy", "RandomPolicy", "agent_ids"]
@@ -105,6 +110,11 @@ class Policy(abc.ABC):
     # -- the two calling conventions -----------------------------------------------------------
     def act(self, observations: dict) -> dict:
         """PettingZoo dicts: ``{agent: obs}`` of the live agents -> ``{agent: action}``."""
+        if not isinstance(observations, Mapping):
+            raise TypeError(
+                "observations must be a dict {agent id: observation}, got "
+                f"{type(observations).__name__}"
+            )
         unknown = [a for a in observations if a not in self.agents]
         if unknown:
             raise ValueError(f"unknown agent id(s) {unknown}; the team is {self.agents}")
@@ -115,12 +125,9 @@ class Policy(abc.ABC):
             raise ValueError(
                 f"{type(self).__name__} needs every agent's observation; missing {missing}"
             )
-        obs = np.stack([np.asarray(observations[a], dtype=np.float64) for a in self.agents])
-        if obs.shape[1] != self.layout.size:
-            raise ValueError(
-                f"observations have {obs.shape[1]} entries, the layout has {self.layout.size}"
-            )
-        _check_finite(obs)
+        size = self.layout.size
+        obs = np.stack([real_vector(observations[a], f"observation of {a}", (size,))
+                        for a in self.agents])
         actions = self.act_array(obs)
         if self.clip_actions:
             actions = np.clip(actions, -1.0, 1.0)
@@ -132,25 +139,37 @@ class Policy(abc.ABC):
         return {"task": a[:2].astype(np.float32), "null": a[2:].astype(np.float32)}
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        """SB3's signature on a per-agent view: (batch, obs_size) -> ((batch, 4), state)."""
-        obs = np.asarray(observation, dtype=np.float64)
-        single = obs.ndim == 1
-        obs = obs.reshape(-1, self.layout.size)
-        _check_finite(obs)
-        n = self.scenario.n_robots
-        if len(obs) % n:
+        """SB3's signature: ``(actions, state)`` for the shapes of the module docstring.
+
+        ``(batch, obs_size)`` per-agent rows (batch a multiple of n) -> ``(batch, 4)``;
+        ``(B, n, obs_size)`` -> ``(B, n, 4)``; joint ``(n obs_size,)`` -> ``(4 n,)`` and
+        ``(B, n obs_size)`` -> ``(B, 4 n)``. Other shapes raise ``ValueError``.
+        """
+        obs = np.asarray(observation)
+        n, size = self.scenario.n_robots, self.layout.size
+        shape = obs.shape
+        if obs.ndim == 1 and shape[0] == n * size:
+            out_shape = (4 * n,)
+        elif obs.ndim == 2 and shape[1] == size and shape[0] % n == 0 and shape[0]:
+            out_shape = (shape[0], 4)
+        elif obs.ndim == 2 and shape[1] == n * size and shape[0]:
+            out_shape = (shape[0], 4 * n)
+        elif obs.ndim == 3 and shape[1:] == (n, size) and shape[0]:
+            out_shape = (shape[0], n, 4)
+        else:
             raise ValueError(
-                f"a batch of {len(obs)} observations is not a whole number of {n}-robot teams"
+                f"observation of shape {shape} is not a whole number of {n}-robot teams in "
+                "any of this policy's inputs: "
+                f"(batch, {size}) per-agent rows with batch a multiple of {n}, (B, {n}, {size}) "
+                f"teams, or joint ({n * size},) / (B, {n * size}) vectors"
             )
+        obs = real_vector(obs, "observation", shape).reshape(-1, n, size)
         if episode_start is not None and np.any(episode_start):
             self.reset()
-        out = np.concatenate(
-            [self.act_array(team) for team in obs.reshape(-1, n, self.layout.size)]
-        )
+        out = np.stack([self.act_array(team) for team in obs])
         if self.clip_actions:
             out = np.clip(out, -1.0, 1.0)
-        out = out.astype(np.float32)
-        return (out[0] if single else out), state
+        return out.astype(np.float32).reshape(out_shape), state
 
 
 def _check_finite(obs: np.ndarray) -> None:

@@ -20,3 +20,12 @@ def team_config() -> WorldConfig:
 def team_init() -> TeamInit:
     ee = TRIANGLE + np.array([1.0, 0.0])
     return TeamInit(ee_pos=ee, base_pos=ee + BASE_OFFSETS, heading=np.zeros(3))
+
+
+@pytest.fixture(autouse=True)
+def _fresh_placement_warnings():
+    """Each test sees the once-per-scenario placement warning afresh."""
+    from nmm_envs.sim import world
+
+    world.reset_placement_warnings()
+    yield

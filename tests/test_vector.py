@@ -74,7 +74,7 @@ def test_batch_equals_singles_across_auto_resets(case):
             for key in SHARED_METRICS:
                 if key in rec["info"][a0]:
                     np.testing.assert_allclose(info[key][b], rec["info"][a0][key], **tol)
-            assert FAILURES[info["failure"][b]] == rec["info"][a0]["failure"]
+            assert info["failure"][b] == rec["info"][a0]["failure"]  # both codes
             if "summary" in rec:
                 resets += 1
                 assert info["_final_obs"][b] and info["_episode_summary"][b]

@@ -10,9 +10,16 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
 from ..task.library import SCENARIOS, resolve_scenario
-from ..task.transport import FAILURES, PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
+from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
 from .core import TransportCore
-from .options import ACTION_FORMATS, core_config
+from .options import (
+    ACTION_FORMATS,
+    check_choice,
+    check_render_size,
+    check_seed,
+    core_config,
+    real_vector,
+)
 
 __all__ = ["CoopTransportEnv", "SCENARIOS", "resolve_scenario"]
 
@@ -36,7 +43,8 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     and the base look-ahead point's (null space) commanded accelerations in the world frame.
     With ``action_format="flat"``: ``Box(-1, 1, (4,))`` = [task x, task y, null x, null y].
     Out-of-bound actions are clipped and counted (``info["clipped"]``); NaN/inf, wrong
-    shapes, missing or unknown agent ids raise ``ValueError``.
+    shapes, missing or unknown agent ids raise ``ValueError``; entries that are not real
+    numbers (strings, bytes, bools, complex, ``Decimal``, objects) raise ``TypeError``.
 
     ## Observation Space
     Per agent a float32 ``Box`` of size ``observation_layout.size``; the layout (named,
@@ -57,16 +65,27 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     failure (a grasp broke; a collision if ``terminate_on_collision``). Truncated after
     ``max_cycles`` steps (default 10% beyond the scenario's duration). The last step's info
     holds the episode summary under ``"episode_summary"`` (``"episode"`` is SB3's Monitor
-    key). Stepping a finished episode raises ``RuntimeError``.
+    key). Stepping a finished episode, or a closed env, raises ``RuntimeError``.
+
+    ## Infos
+    ``reset`` returns an empty info dict per agent (TorchRL builds its info spec from the
+    reset infos and then expects every step info key there, nested dicts excluded). The start
+    state's adjustments (bases moved into reach, EEs onto their grasp points) are in
+    :attr:`placement_adjustments`, with a warning once per scenario. Step infos hold numbers
+    and booleans (``failure`` is the code of :data:`~nmm_envs.task.transport.FAILURES`, 0 for
+    none) and the nested ``reward_terms`` dict; the episode summary's ``failure`` is the name.
 
     ## Arguments
-    ``scenario`` (name or :class:`~nmm_envs.task.scenario.Scenario`), ``backend``,
-    ``render_mode`` (``"rgb_array"`` or ``"human"``), ``max_cycles``, ``preview_horizon`` (5),
+    ``scenario`` (name or :class:`~nmm_envs.task.scenario.Scenario`; default Example A; with
+    ``procedural`` only None or the default, unused), ``backend``,
+    ``render_mode`` (``"rgb_array"`` or ``"human"``; without a display, PyBullet's ``"human"``
+    warns and shows nothing instead of opening its GUI), ``max_cycles``, ``preview_horizon`` (5),
     ``obstacle_slots`` (4), ``action_format``, ``reward_weights``, ``terminate_on_collision``,
     ``procedural`` (draw a new scenario of ``procedural_config`` from the env's generator at
     every reset), ``procedural_config`` (a :class:`~nmm_envs.task.procedural.ProceduralConfig`
     with one team size; default 3 robots), ``init_noise`` (std of a Gaussian perturbation of the
-    initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames),
+    initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames,
+    16..4096 pixels each),
     ``neighbour_slots`` (None: one slot per other robot in index order; an int M: the M nearest
     graph neighbours, so the observation does not depend on the team size).
 
@@ -104,21 +123,26 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             action_format, reward_weights, terminate_on_collision, procedural, procedural_config,
             init_noise, render_size, neighbour_slots,
         )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"unknown render_mode {render_mode!r}; "
-                f"choose one of {self.metadata['render_modes']}"
-            )
-        if action_format not in ACTION_FORMATS:
-            raise ValueError(
-                f"unknown action_format {action_format!r}; choose one of {ACTION_FORMATS}"
-            )
+        check_choice("render_mode", render_mode, self.metadata["render_modes"], allow_none=True)
+        check_choice("action_format", action_format, ACTION_FORMATS)
+        render_size = check_render_size(render_size)
+        self._headless = None
+        if render_mode == "human" and backend == "pybullet":
+            from ..sim.pybullet_world import gui_unavailable
+
+            self._headless = gui_unavailable()
+            if self._headless is not None:
+                gymnasium.logger.warn(
+                    f"render_mode='human': {self._headless}, so PyBullet's GUI is not opened and "
+                    "render() shows nothing; use render_mode='rgb_array' for frames"
+                )
         cfg = core_config(
             scenario=scenario, backend=backend, max_cycles=max_cycles,
             preview_horizon=preview_horizon, obstacle_slots=obstacle_slots,
             reward_weights=reward_weights, terminate_on_collision=terminate_on_collision,
             procedural=procedural, procedural_config=procedural_config, init_noise=init_noise,
-            neighbour_slots=neighbour_slots, gui=render_mode == "human",
+            neighbour_slots=neighbour_slots,
+            gui=render_mode == "human" and self._headless is None,
         )
         self.core = TransportCore(cfg, 1)
         self.backend = backend
@@ -127,7 +151,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         self.procedural = cfg.procedural_config is not None
         self.procedural_config = cfg.procedural_config
         self.init_noise = cfg.init_noise
-        self.render_size = tuple(render_size)
+        self.render_size = render_size
         n = self.core.n
         self.possible_agents = [f"nmm_{i}" for i in range(n)]
         self.agents = []
@@ -151,6 +175,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (n * size,), dtype=np.float32)
         self._renderer = None
         self._finished = True
+        self._closed = False
         self._obs = None
 
     # -- PettingZoo API ------------------------------------------------------------------
@@ -197,7 +222,27 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         """The task of the episode as a single env sees it (references without the env axis)."""
         return _EnvView(self.core)
 
+    @property
+    def placement_adjustments(self) -> list[str]:
+        """How the current episode's start state differs from the requested one (one line per
+        change; empty before the first reset)."""
+        w = self.core.world
+        return [] if w is None else list(w.placements[0].adjustments)
+
     def reset(self, seed=None, options=None):
+        """Start an episode; ``seed`` a non-negative int (numpy ints too) or None.
+
+        ``options`` must be None or empty: the env takes no reset options (ValueError naming
+        the keys otherwise). Returns the observations and an empty info dict per agent.
+        """
+        seed = check_seed(seed)
+        if options is not None:
+            if not isinstance(options, Mapping):
+                raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
+            if options:
+                raise ValueError(
+                    f"this env takes no reset options, got keys {sorted(map(str, options))}"
+                )
         if seed is not None:
             self.core.seed(seed)
         elif getattr(self, "_seeded", False) is False:
@@ -206,10 +251,9 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         self.core.reset_envs([0])
         self.agents = list(self.possible_agents)
         self._finished = False
+        self._closed = False
         self._obs = self.core.observe()[0]
-        adjustments = self.core.world.placements[0].adjustments
-        infos = {a: {"placement": adjustments} for a in self.agents}
-        return self._obs_dict(), infos
+        return self._obs_dict(), {a: {} for a in self.agents}
 
     def _obs_dict(self) -> dict:
         return {a: self._obs[i] for i, a in enumerate(self.agents)}
@@ -233,26 +277,20 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                     raise ValueError(
                         f"action of {agent} must be a dict with keys 'task' and 'null', got {act!r}"
                     )
-                parts = [np.asarray(act["task"], dtype=float), np.asarray(act["null"], dtype=float)]
-                for key, part in zip(("task", "null"), parts, strict=True):
-                    if part.shape != (2,):
-                        raise ValueError(
-                            f"action[{agent!r}][{key!r}] must have shape (2,), got {part.shape}"
-                        )
-                vec = np.concatenate(parts)
+                vec = np.concatenate([
+                    real_vector(act[key], f"action[{agent!r}][{key!r}]", (2,))
+                    for key in ("task", "null")
+                ])
             else:
-                vec = np.asarray(act, dtype=float)
-                if vec.shape != (4,):
-                    raise ValueError(f"action of {agent} must have shape (4,), got {vec.shape}")
-            if not np.all(np.isfinite(vec)):
-                raise ValueError(f"action of {agent} contains NaN or inf: {vec.tolist()}")
+                vec = real_vector(act, f"action of {agent}", (4,))
             out[self._index[agent]] = vec
         return out
 
     def step(self, actions):
         if self._finished:
             raise RuntimeError(
-                "the episode has ended (or reset() was never called); call reset() first"
+                "the env was closed; call reset() to start a new episode" if self._closed
+                else "the episode has ended (or reset() was never called); call reset() first"
             )
         raw = self._parse_actions(actions)
         outcome, truncated, clipped = self.core.step(raw[None])
@@ -263,7 +301,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                                                 strict=True)}
         terms = {a: terminated for a in self.agents}
         truncs = {a: truncated for a in self.agents}
-        failure = FAILURES[int(outcome.failure[0])]
+        failure = int(outcome.failure[0])
         delivered = bool(outcome.delivered[0])
         shared = {k: float(v[0]) for k, v in outcome.shared.items() if k != "object_centroid_gap"}
         shared.update(delivered=delivered, failure=failure)
@@ -281,7 +319,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             info.update(shared)
             infos[a] = info
         if terminated or truncated:
-            summary = self.core.task.episode_summary(0, delivered, int(outcome.failure[0]))
+            summary = self.core.task.episode_summary(0, delivered, failure)
             for a in self.agents:
                 infos[a]["episode_summary"] = summary
             self._finished = True
@@ -305,7 +343,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         if self.core.world is None:
             raise RuntimeError("call reset() before render()")
         if self.backend == "pybullet" and self.render_mode == "human":
-            return None  # the PyBullet GUI shows the world live
+            return None  # the PyBullet GUI shows the world live (or, headless, nothing)
         frame, self._renderer = self.core.backend.render(
             self.core, 0, self._renderer, self.render_size[0], self.render_size[1]
         )
@@ -327,6 +365,9 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         plt.pause(1.0 / self.metadata["render_fps"])
 
     def close(self) -> None:
+        """Free the world and the windows; a later :meth:`reset` builds a new world."""
+        self._closed = self._finished = True
+        self.agents = []
         self.core.close()
         if self._renderer is not None and hasattr(self._renderer, "close"):
             self._renderer.close()

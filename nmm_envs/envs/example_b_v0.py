@@ -5,6 +5,6 @@ See :class:`nmm_envs.envs.coop_transport.CoopTransportEnv`.
 
 from ._factory import constructors
 
-parallel_env, env, raw_env = constructors(scenario="example_b")
+parallel_env, env, raw_env = constructors("nmm_envs/ExampleB-v0", {"scenario": "example_b"})
 
 __all__ = ["parallel_env", "env", "raw_env"]

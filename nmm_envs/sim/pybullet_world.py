@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import sys
 import tempfile
 
 import numpy as np
@@ -42,7 +43,7 @@ from .robot import ROBOT_COLORS, robot_urdf
 from .state import TeamState
 from .world import World, place_team
 
-__all__ = ["PyBulletWorld"]
+__all__ = ["PyBulletWorld", "gui_unavailable"]
 
 _GRAVITY = 9.81
 
@@ -50,6 +51,27 @@ _GRAVITY = 9.81
 def _yaw(quat) -> float:
     x, y, z, w = quat
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def gui_unavailable() -> str | None:
+    """Why PyBullet's GUI cannot open here (None when it can, as far as can be told).
+
+    On Linux and the BSDs the GUI needs an X display: ``DISPLAY`` must be set and, for a
+    local display ``:N``, its socket ``/tmp/.X11-unix/XN`` must exist (PyBullet kills the
+    interpreter without a Python exception when it cannot connect). Remote displays
+    (``host:N``) and other platforms are trusted.
+    """
+    if not sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return None
+    display = os.environ.get("DISPLAY", "")
+    if not display:
+        return "no display: DISPLAY is not set"
+    host, _, number = display.partition(":")
+    number = number.split(".")[0]
+    if host in ("", "unix") and number.isdigit():
+        if not os.path.exists(f"/tmp/.X11-unix/X{number}"):
+            return f"no X server at DISPLAY={display!r} (/tmp/.X11-unix/X{number} is missing)"
+    return None
 
 
 class PyBulletWorld(World):
@@ -64,11 +86,19 @@ class PyBulletWorld(World):
         reach are moved (see ``self.placement.adjustments``).
     gui : bool
         Open PyBullet's GUI instead of DIRECT mode.
+
+    Raises
+    ------
+    RuntimeError
+        ``gui=True`` where no display is available (:func:`gui_unavailable`), before any
+        window is opened.
     """
 
     backend = "pybullet"
 
     def __init__(self, config: WorldConfig, init: TeamInit, gui: bool = False):
+        if gui and (reason := gui_unavailable()) is not None:
+            raise RuntimeError(f"PyBullet's GUI cannot open: {reason}; use gui=False")
         super().__init__(config, init)
         self.placement = place_team(config, init, ees_on_grasp_points=True)
         self._client = None

@@ -12,7 +12,7 @@ from .dynamics import NominalModel
 from .rigid_fit import fit_rigid_2d, transform_points
 from .state import TeamState, as_commands
 
-__all__ = ["World", "InitialPlacement", "place_team"]
+__all__ = ["World", "InitialPlacement", "place_team", "reset_placement_warnings"]
 
 
 class InitialPlacement:
@@ -39,6 +39,34 @@ class InitialPlacement:
         self.adjustments = adjustments
 
 
+_WARNED: set = set()
+"""Keys of the placement warnings already shown (see :func:`_warn_once`)."""
+
+
+def reset_placement_warnings() -> None:
+    """Forget which placement warnings were shown (each is shown again once)."""
+    _WARNED.clear()
+
+
+def _warn_once(config: WorldConfig, adjustments: list[str]) -> None:
+    """Warn about start-state adjustments once per scenario and kind of change.
+
+    The key is the object's grasp points, the reach and which robot had which part moved, so
+    random start perturbations (``init_noise``) that move the same base again stay quiet.
+    """
+    kinds = tuple(" ".join(line.split()[:3]) for line in adjustments)  # "robot 1: base"
+    key = (np.asarray(config.obj.grasp_points).tobytes(), tuple(config.reach), kinds)
+    if key in _WARNED:
+        return
+    _WARNED.add(key)
+    warnings.warn(
+        "initial state adjusted: " + "; ".join(adjustments)
+        + " (shown once per scenario; every reset's adjustments are in the placement's "
+        "`adjustments`, e.g. env.placement_adjustments)",
+        stacklevel=4,
+    )
+
+
 def place_team(config: WorldConfig, init: TeamInit, ees_on_grasp_points: bool) -> InitialPlacement:
     """Resolve the requested start state into one the robots can take.
 
@@ -47,7 +75,10 @@ def place_team(config: WorldConfig, init: TeamInit, ees_on_grasp_points: bool) -
       the EEs start exactly on the fitted grasp points.
     * A base whose look-ahead point is not within ``config.reach`` of its EE (the reach the
       scenarios are designed for, inside the arm's well-conditioned reach) is moved along the
-      EE-base line to the nearest such distance (with a warning).
+      EE-base line to the nearest such distance.
+
+    Every change is listed in the result's ``adjustments``; a warning says so once per
+    scenario (object geometry, reach and the kinds of change made), not at every reset.
     """
     n = config.n_robots
     if init.n_robots != n:
@@ -83,7 +114,7 @@ def place_team(config: WorldConfig, init: TeamInit, ees_on_grasp_points: bool) -
             f"moved to {np.round(base[i], 3).tolist()}"
         )
     if adjustments:
-        warnings.warn("initial state adjusted: " + "; ".join(adjustments), stacklevel=3)
+        _warn_once(config, adjustments)
     return InitialPlacement(
         ee, base, init.heading.copy(), init.ee_vel.copy(), init.base_vel.copy(), pose, adjustments
     )
