@@ -126,6 +126,13 @@ class Policy(abc.ABC):
                 f"{type(self).__name__} needs every agent's observation; missing {missing}"
             )
         size = self.layout.size
+        for a in self.agents:
+            shape = np.shape(observations[a])
+            if shape != (size,) and not isinstance(observations[a], (str, bytes)):
+                raise ValueError(
+                    f"observation of {a} has shape {shape}: {int(np.prod(shape))} entries, the "
+                    f"layout has {size}"
+                )
         obs = np.stack([real_vector(observations[a], f"observation of {a}", (size,))
                         for a in self.agents])
         actions = self.act_array(obs)
@@ -145,7 +152,7 @@ class Policy(abc.ABC):
         ``(B, n, obs_size)`` -> ``(B, n, 4)``; joint ``(n obs_size,)`` -> ``(4 n,)`` and
         ``(B, n obs_size)`` -> ``(B, 4 n)``. Other shapes raise ``ValueError``.
         """
-        obs = np.asarray(observation)
+        obs = real_vector(observation, "observation", np.asarray(observation).shape)
         n, size = self.scenario.n_robots, self.layout.size
         shape = obs.shape
         if obs.ndim == 1 and shape[0] == n * size:
@@ -163,7 +170,7 @@ class Policy(abc.ABC):
                 f"(batch, {size}) per-agent rows with batch a multiple of {n}, (B, {n}, {size}) "
                 f"teams, or joint ({n * size},) / (B, {n * size}) vectors"
             )
-        obs = real_vector(obs, "observation", shape).reshape(-1, n, size)
+        obs = obs.reshape(-1, n, size)
         if episode_start is not None and np.any(episode_start):
             self.reset()
         out = np.stack([self.act_array(team) for team in obs])

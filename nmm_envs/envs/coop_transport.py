@@ -232,17 +232,13 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     def reset(self, seed=None, options=None):
         """Start an episode; ``seed`` a non-negative int (numpy ints too) or None.
 
-        ``options`` must be None or empty: the env takes no reset options (ValueError naming
-        the keys otherwise). Returns the observations and an empty info dict per agent.
+        ``options`` must be None or a dict; the env takes no reset options and ignores its keys
+        (PettingZoo's API test passes arbitrary ones). Returns the observations and an empty
+        info dict per agent.
         """
         seed = check_seed(seed)
-        if options is not None:
-            if not isinstance(options, Mapping):
-                raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
-            if options:
-                raise ValueError(
-                    f"this env takes no reset options, got keys {sorted(map(str, options))}"
-                )
+        if options is not None and not isinstance(options, Mapping):
+            raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
         if seed is not None:
             self.core.seed(seed)
         elif getattr(self, "_seeded", False) is False:
