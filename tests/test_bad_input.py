@@ -56,7 +56,7 @@ def env():
         ({"preview_horizon": 10**6}, ValueError, r"preview_horizon must be in \[1, 1000\]"),
         ({"max_cycles": True}, TypeError, "max_cycles must be an int"),
         ({"render_size": (100000, 100000)}, ValueError, "render_size width must be <= 4096"),
-        ({"render_size": (640, 0)}, ValueError, "render_size height must be >= 16"),
+        ({"render_size": (640, 0)}, ValueError, "render_size height must be >= 32"),
         ({"render_size": "640x480"}, TypeError, "render_size must be a"),
         ({"backend": np.array(["ideal"])}, ValueError, "unknown backend"),
         ({"scenario": "example_b", "procedural": True}, ValueError, "not used with procedural"),

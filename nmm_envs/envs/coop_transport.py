@@ -85,7 +85,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
     every reset), ``procedural_config`` (a :class:`~nmm_envs.task.procedural.ProceduralConfig`
     with one team size; default 3 robots), ``init_noise`` (std of a Gaussian perturbation of the
     initial EE and base positions, m; default 0), ``render_size`` ((width, height) of frames,
-    16..4096 pixels each),
+    32..4096 pixels each),
     ``neighbour_slots`` (None: one slot per other robot in index order; an int M: the M nearest
     graph neighbours, so the observation does not depend on the team size).
 

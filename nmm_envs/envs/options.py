@@ -48,12 +48,12 @@ def check_choice(name: str, value, choices, allow_none: bool = False):
 
 
 def check_render_size(value) -> tuple[int, int]:
-    """``(width, height)`` in pixels, each an int in [16, :data:`MAX_RENDER_SIZE`]."""
+    """``(width, height)`` in pixels, each an int in [32, :data:`MAX_RENDER_SIZE`]."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
         raise TypeError(f"render_size must be a (width, height) pair of ints, got {value!r}")
     out = []
     for side, v in zip(("width", "height"), value, strict=True):
-        v = check_int(f"render_size {side}", v, 16)
+        v = check_int(f"render_size {side}", v, 32)
         if v > MAX_RENDER_SIZE:
             raise ValueError(
                 f"render_size {side} must be <= {MAX_RENDER_SIZE} pixels, got {v}"
