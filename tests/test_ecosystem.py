@@ -29,22 +29,35 @@ def headless(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
 
 
-def test_supersuit_sb3_recipe_trains():
+def _supersuit_ppo(steps: int):
     ss = pytest.importorskip("supersuit", reason="SuperSuit not installed (ecosystem extra)")
     sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 not installed")
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(0)  # not PPO(seed=): SB3 would call ConcatVecEnv.seed (missing upstream)
     env = CoopTransportEnv(backend="ideal", action_format="flat", max_cycles=60)
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, 2, num_cpus=0, base_class="stable_baselines3")
-    # no seed= here: SB3 would call ConcatVecEnv.seed, which SuperSuit lacks (upstream)
     model = sb3.PPO("MlpPolicy", vec, n_steps=128, batch_size=128, n_epochs=1, verbose=0,
                     device="cpu")
-    model.learn(3000)
+    model.learn(steps)
+    return model, vec
+
+
+def test_supersuit_sb3_recipe_trains():
+    model, vec = _supersuit_ppo(3000)
     assert model.num_timesteps >= 3000
     # "episode" stays free for SB3's VecMonitor record; ours is "episode_summary"
     assert len(model.ep_info_buffer) == 0
     actions, _ = model.predict(vec.reset(), deterministic=True)
     assert actions.shape == (6, 4) and np.all(np.isfinite(actions))
+    with pytest.raises(AttributeError, match="seed"):  # the upstream gap the README names
+        vec.reset(seed=0)
     vec.close()
+    again, vec = _supersuit_ppo(3000)  # set_random_seed makes the recipe repeatable
+    vec.close()
+    for p, q in zip(model.policy.parameters(), again.policy.parameters(), strict=True):
+        assert bool((p == q).all())
 
 
 @pytest.mark.parametrize("action_format", ["flat", "dict"])
