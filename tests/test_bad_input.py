@@ -245,7 +245,8 @@ def test_placement_warning_once_per_scenario():
 
 # -- headless human mode ---------------------------------------------------------------------
 def test_pybullet_gui_refuses_without_display(monkeypatch):
-    from nmm_envs.sim.pybullet_world import PyBulletWorld, gui_unavailable
+    from nmm_envs.sim.display import gui_unavailable
+    from nmm_envs.sim.pybullet_world import PyBulletWorld
     from nmm_envs.task.library import resolve_scenario
 
     monkeypatch.delenv("DISPLAY", raising=False)

@@ -9,6 +9,7 @@ installed (``pip install -e ".[dev,rl,ecosystem,rllib]"`` installs them all; CI 
 from __future__ import annotations
 
 import functools
+import multiprocessing
 import warnings
 
 import gymnasium
@@ -19,7 +20,10 @@ import nmm_envs  # noqa: F401  (registers the ids)
 from nmm_envs.envs import example_a_v0
 from nmm_envs.envs.coop_transport import CoopTransportEnv
 
-pytestmark = pytest.mark.filterwarnings("ignore:initial state adjusted")
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:initial state adjusted"),
+    pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested"),
+]
 
 
 @pytest.fixture
@@ -60,8 +64,17 @@ def test_supersuit_sb3_recipe_trains():
         assert bool((p == q).all())
 
 
+@pytest.fixture
+def keep_start_method():
+    """Importing TorchRL sets multiprocessing's start method to "spawn"; later tests (which
+    fork AsyncVectorEnv workers that inherit the registry) get the default back."""
+    before = multiprocessing.get_start_method(allow_none=True)
+    yield
+    multiprocessing.set_start_method(before, force=True)
+
+
 @pytest.mark.parametrize("action_format", ["flat", "dict"])
-def test_torchrl_wrapper_passes_check_env_specs_and_rolls_out(action_format):
+def test_torchrl_wrapper_passes_check_env_specs_and_rolls_out(action_format, keep_start_method):
     pytest.importorskip("torchrl", reason="TorchRL not installed (ecosystem extra)")
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.envs.utils import check_env_specs

@@ -128,7 +128,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         render_size = check_render_size(render_size)
         self._headless = None
         if render_mode == "human" and backend == "pybullet":
-            from ..sim.pybullet_world import gui_unavailable
+            from ..sim.display import gui_unavailable
 
             self._headless = gui_unavailable()
             if self._headless is not None:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import functools
 import math
 import os
-import sys
 import tempfile
 
 import numpy as np
@@ -36,6 +35,7 @@ import pybullet
 from pybullet_utils import bullet_client
 
 from .config import TeamInit, WorldConfig
+from .display import gui_unavailable
 from .fast_decoupling import TwoLinkDecoupler
 from .pybullet_contacts import ContactAccumulator
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d
@@ -43,7 +43,7 @@ from .robot import ROBOT_COLORS, robot_urdf
 from .state import TeamState
 from .world import World, place_team
 
-__all__ = ["PyBulletWorld", "gui_unavailable"]
+__all__ = ["PyBulletWorld"]
 
 _GRAVITY = 9.81
 
@@ -51,27 +51,6 @@ _GRAVITY = 9.81
 def _yaw(quat) -> float:
     x, y, z, w = quat
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def gui_unavailable() -> str | None:
-    """Why PyBullet's GUI cannot open here (None when it can, as far as can be told).
-
-    On Linux and the BSDs the GUI needs an X display: ``DISPLAY`` must be set and, for a
-    local display ``:N``, its socket ``/tmp/.X11-unix/XN`` must exist (PyBullet kills the
-    interpreter without a Python exception when it cannot connect). Remote displays
-    (``host:N``) and other platforms are trusted.
-    """
-    if not sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
-        return None
-    display = os.environ.get("DISPLAY", "")
-    if not display:
-        return "no display: DISPLAY is not set"
-    host, _, number = display.partition(":")
-    number = number.split(".")[0]
-    if host in ("", "unix") and number.isdigit():
-        if not os.path.exists(f"/tmp/.X11-unix/X{number}"):
-            return f"no X server at DISPLAY={display!r} (/tmp/.X11-unix/X{number} is missing)"
-    return None
 
 
 class PyBulletWorld(World):
@@ -90,8 +69,8 @@ class PyBulletWorld(World):
     Raises
     ------
     RuntimeError
-        ``gui=True`` where no display is available (:func:`gui_unavailable`), before any
-        window is opened.
+        ``gui=True`` where no display is available
+        (:func:`~nmm_envs.sim.display.gui_unavailable`), before any window is opened.
     """
 
     backend = "pybullet"
