@@ -59,6 +59,8 @@ def env():
         ({"render_size": (640, 0)}, ValueError, "render_size height must be >= 32"),
         ({"render_size": "640x480"}, TypeError, "render_size must be a"),
         ({"backend": np.array(["ideal"])}, ValueError, "unknown backend"),
+        ({"backend": np.array(["pybullet"]), "render_mode": "human"}, ValueError,
+         "unknown backend"),
         ({"scenario": "example_b", "procedural": True}, ValueError, "not used with procedural"),
     ],
 )

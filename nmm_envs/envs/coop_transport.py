@@ -127,7 +127,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         check_choice("action_format", action_format, ACTION_FORMATS)
         render_size = check_render_size(render_size)
         self._headless = None
-        if render_mode == "human" and backend == "pybullet":
+        if render_mode == "human" and isinstance(backend, str) and backend == "pybullet":
             from ..sim.display import gui_unavailable
 
             self._headless = gui_unavailable()
