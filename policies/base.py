@@ -97,13 +97,13 @@ class Policy(abc.ABC):
         and overrides this with one batched computation. Actions are clipped to [-1, 1] when
         :attr:`clip_actions` is set.
         """
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 3 or obs.shape[1:] != (self.scenario.n_robots, self.layout.size):
+        shape = np.shape(obs)
+        if len(shape) != 3 or shape[1:] != (self.scenario.n_robots, self.layout.size):
             raise ValueError(
                 f"act_batch takes observations (B, {self.scenario.n_robots}, "
-                f"{self.layout.size}), got {obs.shape}"
+                f"{self.layout.size}), got {shape}"
             )
-        _check_finite(obs.reshape(-1, self.layout.size))
+        obs = real_vector(obs, "obs", shape)
         out = np.stack([self.act_array(team) for team in obs])
         return np.clip(out, -1.0, 1.0) if self.clip_actions else out
 
@@ -177,12 +177,6 @@ class Policy(abc.ABC):
         if self.clip_actions:
             out = np.clip(out, -1.0, 1.0)
         return out.astype(np.float32).reshape(out_shape), state
-
-
-def _check_finite(obs: np.ndarray) -> None:
-    if not np.isfinite(obs).all():
-        rows = sorted(set(np.nonzero(~np.isfinite(obs))[0].tolist()))
-        raise ValueError(f"observations contain NaN or inf (rows {rows})")
 
 
 class ZeroPolicy(Policy):

@@ -37,9 +37,10 @@ from __future__ import annotations
 import numpy as np
 
 from nmm_envs.envs.observation import NEIGHBOUR_FIELDS
+from nmm_envs.envs.options import real_vector
 from nmm_envs.task.virtual_structure import VirtualStructure
 
-from .base import Policy, _check_finite
+from .base import Policy
 
 __all__ = ["ConsensusPolicy", "FeedforwardConsensusPolicy"]
 
@@ -115,11 +116,10 @@ class ConsensusPolicy(Policy):
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         """Actions (B, n, 4) from a batch of teams' observations (B, n, obs_size), vectorised."""
-        obs = np.asarray(obs, dtype=np.float64)
-        n = self.scenario.n_robots
-        if obs.ndim != 3 or obs.shape[1:] != (n, self.layout.size):
-            raise ValueError(f"obs must have shape (B, {n}, {self.layout.size}), got {obs.shape}")
-        _check_finite(obs.reshape(-1, self.layout.size))
+        n, shape = self.scenario.n_robots, np.shape(obs)
+        if len(shape) != 3 or shape[1:] != (n, self.layout.size):
+            raise ValueError(f"obs must have shape (B, {n}, {self.layout.size}), got {shape}")
+        obs = real_vector(obs, "obs", shape)
         return self._commands(obs)
 
     # -- the law ------------------------------------------------------------------------------
