@@ -315,3 +315,14 @@ def test_consensus_with_huge_observations_raises(env):
         pol.act({a: np.full_like(o, 1e20) for a, o in obs.items()})
     acts = pol.act(obs)
     assert all(np.all(np.isfinite(a)) for a in acts.values())
+
+
+def test_act_batch_takes_real_numbers_only(team, env):
+    pol, obs = team
+    cons = ConsensusPolicy.from_env(env)
+    for policy in (pol, cons):
+        assert policy.act_batch(obs[None]).shape == (1, 3, 4)
+        with pytest.raises(TypeError, match="obs must hold real numbers"):
+            policy.act_batch(obs[None].astype(str))
+        with pytest.raises(ValueError, match=r"\(B, 3, 117\)"):
+            policy.act_batch(obs)
