@@ -35,6 +35,7 @@ import pybullet
 from pybullet_utils import bullet_client
 
 from .config import TeamInit, WorldConfig
+from .display import gui_unavailable
 from .fast_decoupling import TwoLinkDecoupler
 from .pybullet_contacts import ContactAccumulator
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d
@@ -64,11 +65,19 @@ class PyBulletWorld(World):
         reach are moved (see ``self.placement.adjustments``).
     gui : bool
         Open PyBullet's GUI instead of DIRECT mode.
+
+    Raises
+    ------
+    RuntimeError
+        ``gui=True`` where no display is available
+        (:func:`~nmm_envs.sim.display.gui_unavailable`), before any window is opened.
     """
 
     backend = "pybullet"
 
     def __init__(self, config: WorldConfig, init: TeamInit, gui: bool = False):
+        if gui and (reason := gui_unavailable()) is not None:
+            raise RuntimeError(f"PyBullet's GUI cannot open: {reason}; use gui=False")
         super().__init__(config, init)
         self.placement = place_team(config, init, ees_on_grasp_points=True)
         self._client = None
