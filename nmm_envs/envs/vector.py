@@ -29,7 +29,7 @@ from gymnasium.vector import AutoresetMode
 
 from ..task.transport import FAILURES, REWARD_TERMS, SUMMARY_KEYS
 from .core import TransportCore
-from .options import core_config
+from .options import check_seed, core_config
 
 __all__ = ["BatchTransportEnv", "CentralVectorEnv"]
 
@@ -69,21 +69,13 @@ def as_batch_actions(actions, B: int, agents: list[str]) -> np.ndarray:
     return arr
 
 
-def _seed_ok(s) -> bool:
-    return not isinstance(s, bool) and isinstance(s, (int, np.integer)) and s >= 0
-
-
 def _check_seeds(seed, B: int):
-    """A non-negative int, or a sequence of B of them (ValueError otherwise)."""
-    if _seed_ok(seed):
-        return int(seed)
-    if isinstance(seed, (list, tuple, np.ndarray)) and len(seed) == B and all(
-        _seed_ok(s) for s in seed
-    ):
-        return [int(s) for s in seed]
-    raise ValueError(
-        f"seed must be a non-negative int, a sequence of {B} of them, or None; got {seed!r}"
-    )
+    """A non-negative int, or a sequence of B of them (:func:`~.options.check_seed` each)."""
+    if isinstance(seed, (list, tuple, np.ndarray)):
+        if len(seed) != B:
+            raise ValueError(f"seed must be one int or a sequence of {B} ints, got {len(seed)}")
+        return [check_seed(s) for s in seed]
+    return check_seed(seed)
 
 
 def _numeric(value, name: str) -> np.ndarray:
