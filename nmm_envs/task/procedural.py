@@ -221,7 +221,7 @@ def _rect_gap(c1, yaw1, h1, c2, yaw2, h2) -> np.ndarray:
           for f in (lambda y: (np.cos(y), np.sin(y)), lambda y: (-np.sin(y), np.cos(y)))]
     gaps = []
     for a in ax:
-        p = [np.abs(np.sum(a * v, axis=-1)) for v in (d, *ax)]
+        p = [np.abs(a[..., 0] * v[..., 0] + a[..., 1] * v[..., 1]) for v in (d, *ax)]
         gaps.append(p[0] - h1[..., 0] * p[1] - h1[..., 1] * p[2] - h2[..., 0] * p[3]
                     - h2[..., 1] * p[4])
     return np.max(gaps, axis=0)
@@ -317,11 +317,14 @@ def clearances(scenario: Scenario, step: float = 0.05) -> Clearances:
 
 
 # -- sampling -------------------------------------------------------------------------------
-def _seg_dist(p, q, r, s, k=9):
-    """Approximate least distance between segments pq and rs (sampled)."""
-    t = np.linspace(0.0, 1.0, k)[:, None]
-    a, b = p + t * (q - p), r + t * (s - r)
-    return np.linalg.norm(a[:, None] - b[None], axis=-1).min()
+_SEG_T = np.linspace(0.0, 1.0, 9)[:, None]
+
+
+def _seg_dists(p, q) -> np.ndarray:
+    """Approximate least distances (n, n) between the segments p_i q_i (sampled, 9 points)."""
+    a = p[:, None] + _SEG_T * (q - p)[:, None]  # (n, 9, 2)
+    d = a[:, None, :, None] - a[None, :, None, :]  # (n, n, 9, 9, 2)
+    return np.linalg.norm(d, axis=-1).min(axis=(2, 3))
 
 
 def _formation_ok(ee, base, shrink, cfg: ProceduralConfig) -> bool:
@@ -340,8 +343,7 @@ def _formation_ok(ee, base, shrink, cfg: ProceduralConfig) -> bool:
         sep = np.maximum(np.abs(d[..., 0]) - 2 * _FH[0], np.abs(d[..., 1]) - 2 * _FH[1])
         if sep[iu].min() < 0.05:
             return False
-        if any(_seg_dist(ee[i], b[i], ee[j], b[j]) < cfg.min_arm_separation
-               for i, j in zip(*iu, strict=True)):
+        if _seg_dists(ee, b)[iu].min() < cfg.min_arm_separation:
             return False
     return True
 
