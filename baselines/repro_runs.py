@@ -161,7 +161,7 @@ def run_episode(
     policy_kwargs : dict, optional
         Controller constructor arguments (e.g. ``{"W": 1.0}`` for DMPC).
     """
-    from nmm_envs.envs.coop_transport import SCENARIOS
+    from nmm_envs.task.library import SCENARIOS
 
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; choose one of {sorted(SCENARIOS)}")

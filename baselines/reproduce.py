@@ -26,7 +26,7 @@ import shutil
 
 import numpy as np
 
-from nmm_envs.task.scenario import example_a, example_b
+from nmm_envs.task.library import SCENARIOS
 
 from . import repro_plots as plots
 from .repro_runs import CONTROLLERS, Trace, run_episode
@@ -34,7 +34,6 @@ from .repro_sensitivity import sensitivity, sensitivity_table
 
 TOL = 0.01  # m and m/s: "converged" means below 1 cm (1 cm/s)
 END_MARGIN = 5.0  # s before the path's end excluded from settling/recovery (see metrics())
-SCENARIOS = {"example_a": example_a, "example_b": example_b}
 SETTLED = (40.0, 50.0)  # s: Example A's settled window before the disturbance (A3's level)
 # B4: windows of each robot's own EE path parameter. The baseline's corners at sigma 30 and 40
 # are blended over +-3; "before" starts past the obstacles (sigma ~13-20), "after" stops short

@@ -125,9 +125,9 @@ class Task:
             from nmm_envs.task.procedural import procedural
 
             return procedural(self.seed, **dict(self.overrides))
-        from nmm_envs.task.scenario import example_a, example_b
+        from nmm_envs.task.library import resolve_scenario
 
-        return {"example_a": example_a, "example_b": example_b}[self.scenario]()
+        return resolve_scenario(self.scenario)
 
     def make_env(self, scenario=None):
         """A fresh (not yet reset) :class:`~nmm_envs.envs.coop_transport.CoopTransportEnv`."""

@@ -30,17 +30,11 @@ def reference(t: float, length: float = 5.0, duration: float = 25.0):
 
 
 def make_world(backend: str):
+    from .envs.backends import get_backend
+
     cfg = WorldConfig(obj=ObjectParams(EE_OFFSETS, mass=2.0))
     init = TeamInit(ee_pos=EE_OFFSETS, base_pos=BASE_OFFSETS, heading=np.zeros(3))
-    if backend == "pybullet":
-        from .sim.pybullet_world import PyBulletWorld
-
-        return PyBulletWorld(cfg, init)
-    if backend == "ideal":
-        from .sim.ideal_world import IdealWorld
-
-        return IdealWorld(cfg, init)
-    raise ValueError(f"unknown backend {backend!r}; choose 'pybullet' or 'ideal'")
+    return get_backend(backend).world(cfg, init)
 
 
 def run(backend: str = "pybullet", duration: float = 27.0, kp: float = 4.0, kd: float = 4.0):

@@ -57,10 +57,18 @@ class PyBulletBatch:
 
 
 class Backend:
-    """A physics backend: how to make a world batch and how to render one of its envs."""
+    """A physics backend: how to make a world batch (or one world) and how to render one of
+    its envs."""
 
     name = ""
     render_modes = ("rgb_array", "human")
+    live_gui = False
+    """Whether ``render_mode="human"`` shows the world live in the engine's own window."""
+
+    @staticmethod
+    def world(config, init):
+        """One :class:`~nmm_envs.sim.world.World` (the single-world interface)."""
+        raise NotImplementedError
 
     @staticmethod
     def make(configs, inits, *, gui: bool = False, workers: int = 0):
@@ -75,6 +83,12 @@ class IdealBackend(Backend):
     """The paper's closed-loop model, batched."""
 
     name = "ideal"
+
+    @staticmethod
+    def world(config, init):
+        from ..sim.ideal_world import IdealWorld
+
+        return IdealWorld(config, init)
 
     @staticmethod
     def make(configs, inits, *, gui: bool = False, workers: int = 0):
@@ -100,6 +114,13 @@ class PyBulletBackend(Backend):
     """The multibody plant, one world per env."""
 
     name = "pybullet"
+    live_gui = True
+
+    @staticmethod
+    def world(config, init):
+        from ..sim.pybullet_world import PyBulletWorld
+
+        return PyBulletWorld(config, init)
 
     @staticmethod
     def make(configs, inits, *, gui: bool = False, workers: int = 0):

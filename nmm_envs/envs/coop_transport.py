@@ -11,6 +11,7 @@ from pettingzoo import ParallelEnv
 
 from ..task.library import SCENARIOS, resolve_scenario
 from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
+from .backends import BACKENDS
 from .core import TransportCore
 from .options import (
     ACTION_FORMATS,
@@ -127,7 +128,9 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         check_choice("action_format", action_format, ACTION_FORMATS)
         render_size = check_render_size(render_size)
         self._headless = None
-        if render_mode == "human" and isinstance(backend, str) and backend == "pybullet":
+        if render_mode == "human" and isinstance(backend, str) and backend in BACKENDS and (
+            BACKENDS[backend].live_gui
+        ):
             from ..sim.display import gui_unavailable
 
             self._headless = gui_unavailable()
@@ -338,7 +341,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             return None
         if self.core.world is None:
             raise RuntimeError("call reset() before render()")
-        if self.backend == "pybullet" and self.render_mode == "human":
+        if self.core.backend.live_gui and self.render_mode == "human":
             return None  # the PyBullet GUI shows the world live (or, headless, nothing)
         frame, self._renderer = self.core.backend.render(
             self.core, 0, self._renderer, self.render_size[0], self.render_size[1]
