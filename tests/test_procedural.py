@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from nmm_envs.sim.geometry2d import rect_gap
 from nmm_envs.task.geometry import Boxes
 from nmm_envs.task.procedural import (
     BASE_RADIUS,
     MAX_TURN_RATIO,
     ProceduralConfig,
-    _rect_gap,
     clearances,
     procedural,
     sample_scenario,
@@ -138,13 +138,13 @@ def test_clearances_reproduce_example_b_design():
         clearances(procedural(0, n_obstacles=(0, 0)))
 
 
-def test_rect_gap():
+def testrect_gap():
     h = np.array([1.0, 0.5])
-    assert _rect_gap([0, 0], 0.0, h, [3, 0], 0.0, h) == pytest.approx(1.0)
-    assert _rect_gap([0, 0], 0.0, h, [1.5, 0], 0.0, h) == pytest.approx(-0.5)
+    assert rect_gap([0, 0], 0.0, h, [3, 0], 0.0, h) == pytest.approx(1.0)
+    assert rect_gap([0, 0], 0.0, h, [1.5, 0], 0.0, h) == pytest.approx(-0.5)
     # a unit square rotated 45 deg, corner pointing at the other's side 0.1 m away
     sq = np.array([0.5, 0.5])
-    gap = _rect_gap([0, 0], 0.0, sq, [0.6 + math.sqrt(0.5), 0], math.pi / 4, sq)
+    gap = rect_gap([0, 0], 0.0, sq, [0.6 + math.sqrt(0.5), 0], math.pi / 4, sq)
     assert gap == pytest.approx(0.1)
     assert Boxes.empty() is not None  # geometry module imports cleanly alongside
 

@@ -1,10 +1,11 @@
-"""Planar collision geometry for the ideal backend: oriented rectangles and capsules.
+"""Planar collision geometry (oriented rectangles, capsules): contacts and clearances.
 
 The ideal backend (:mod:`nmm_envs.sim.ideal_world`) has no physics engine, so its contact
 read-out comes from these exact planar tests:
 
-* :func:`rects_overlap`: separating-axis test of two oriented rectangles (the bases' footprints,
-  the object, the obstacles);
+* :func:`rect_gap` / :func:`rects_overlap`: separating-axis gap and test of two oriented
+  rectangles (the bases' footprints, the object, the obstacles; the procedural generator's
+  clearances);
 * :func:`capsules_overlap_rects`: whether a capsule (a segment swept by a disc: an arm link, or
   the EE sphere as a zero-length segment) overlaps an oriented rectangle, from the exact
   segment-to-rectangle distance;
@@ -32,6 +33,7 @@ __all__ = [
     "capsules_overlap_rects",
     "point_rect_distance",
     "rect_corners",
+    "rect_gap",
     "rects_overlap",
     "segment_rect_distance",
 ]
@@ -76,8 +78,35 @@ def rect_corners(center, half, yaw) -> np.ndarray:
     return center[..., None, :] + np.stack([x, y], axis=-1)
 
 
+def rect_gap(center1, yaw1, half1, center2, yaw2, half2) -> np.ndarray:
+    """Separating-axis gap (m) between oriented rectangles, broadcast over leading axes.
+
+    The largest, over the four edge normals (two per rectangle), of the distance between the
+    rectangles' projections: > 0 disjoint (and at least that far apart), < 0 overlapping
+    (by at most that depth along the best axis), 0 touching.
+
+    Parameters
+    ----------
+    center1, center2 : array (..., 2)
+        Centres, m.
+    yaw1, yaw2 : array (...,)
+        Orientations, rad.
+    half1, half2 : array (..., 2)
+        Half sizes (hx, hy), m.
+    """
+    d = np.asarray(center2, float) - np.asarray(center1, float)
+    h1, h2 = np.asarray(half1, float), np.asarray(half2, float)
+    axes = [a for y in (yaw1, yaw2) for a in _axes(np.asarray(y, float))]
+    gaps = []
+    for a in axes:
+        p = [np.abs(a[..., 0] * v[..., 0] + a[..., 1] * v[..., 1]) for v in (d, *axes)]
+        gaps.append(p[0] - h1[..., 0] * p[1] - h1[..., 1] * p[2] - h2[..., 0] * p[3]
+                    - h2[..., 1] * p[4])
+    return np.max(gaps, axis=0)
+
+
 def rects_overlap(center1, half1, yaw1, center2, half2, yaw2) -> np.ndarray:
-    """Separating-axis test of oriented rectangles.
+    """Separating-axis test of oriented rectangles: :func:`rect_gap` ``< 0``.
 
     Two rectangles overlap unless their projections onto one of the four edge normals (two
     per rectangle) are disjoint. Touching rectangles do not overlap.
@@ -96,26 +125,7 @@ def rects_overlap(center1, half1, yaw1, center2, half2, yaw2) -> np.ndarray:
     ndarray of bool, shape (...)
         The broadcast shape of the inputs (without the trailing 2).
     """
-    c1 = np.asarray(center1, dtype=float)
-    c2 = np.asarray(center2, dtype=float)
-    h1 = np.asarray(half1, dtype=float)
-    h2 = np.asarray(half2, dtype=float)
-    u1, v1 = _axes(np.asarray(yaw1, dtype=float))
-    u2, v2 = _axes(np.asarray(yaw2, dtype=float))
-    shape = np.broadcast_shapes(c1.shape, c2.shape, h1.shape, h2.shape, u1.shape, u2.shape)
-    axes = np.stack([np.broadcast_to(a, shape) for a in (u1, v1, u2, v2)], axis=-2)  # (..., 4, 2)
-    d = (c2 - c1)[..., None, :]
-
-    def dot(a, b):
-        return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
-
-    r1 = h1[..., None, 0] * np.abs(dot(axes, u1[..., None, :])) + h1[..., None, 1] * np.abs(
-        dot(axes, v1[..., None, :])
-    )
-    r2 = h2[..., None, 0] * np.abs(dot(axes, u2[..., None, :])) + h2[..., None, 1] * np.abs(
-        dot(axes, v2[..., None, :])
-    )
-    return np.all(np.abs(dot(axes, d)) < r1 + r2, axis=-1)
+    return rect_gap(center1, yaw1, half1, center2, yaw2, half2) < 0.0
 
 
 def _point_box_distance_local(p: np.ndarray, half: np.ndarray) -> np.ndarray:

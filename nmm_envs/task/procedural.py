@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..sim.config import BoxObstacle, ObjectParams
+from ..sim.geometry2d import rect_gap
 from ..sim.robot import RobotParams
 from .baseline import Baseline, PolylineBaseline
 from .geometry import Boxes, predict_detections
@@ -213,20 +214,6 @@ class ProceduralConfig:
 
 
 # -- geometry -------------------------------------------------------------------------------
-def _rect_gap(c1, yaw1, h1, c2, yaw2, h2) -> np.ndarray:
-    """Separating-axis gap (m) between oriented rectangles (broadcast): > 0 disjoint (and at
-    least that far apart), < 0 overlapping by that penetration depth."""
-    d, h1, h2 = np.asarray(c2, float) - c1, np.asarray(h1, float), np.asarray(h2, float)
-    ax = [np.stack(f(np.asarray(y, float)), -1) for y in (yaw1, yaw2)
-          for f in (lambda y: (np.cos(y), np.sin(y)), lambda y: (-np.sin(y), np.cos(y)))]
-    gaps = []
-    for a in ax:
-        p = [np.abs(a[..., 0] * v[..., 0] + a[..., 1] * v[..., 1]) for v in (d, *ax)]
-        gaps.append(p[0] - h1[..., 0] * p[1] - h1[..., 1] * p[2] - h2[..., 0] * p[3]
-                    - h2[..., 1] * p[4])
-    return np.max(gaps, axis=0)
-
-
 def _footprints(baseline: Baseline, offsets, sigma, scale=1.0):
     """Base nodes (G, n, 2), footprint centres (G, n, 2) and headings (G, n) at sigma (G,)."""
     ref = reference_nodes(baseline, offsets, np.asarray(sigma)[:, None], scale=scale)
@@ -254,7 +241,7 @@ def _measure(sweep, obstacles) -> dict:
                for o in obstacles]), np.array([o.yaw for o in obstacles]))
 
     def gap(c, y, h, axes):
-        return _rect_gap(c[..., None, :], y[..., None], h, bx.centres, bx.yaw,
+        return rect_gap(c[..., None, :], y[..., None], h, bx.centres, bx.yaw,
                          bx.half_extents).min(axis=axes)
 
     return dict(path=bx.signed_distance(path).min(axis=0),
@@ -294,7 +281,7 @@ def _nominal_gap(sc: Scenario) -> np.ndarray:
     sig = sc.baseline.sigma_start + np.arange(steps) * T * sc.v_s
     _, c, y = _footprints(sc.baseline, sc.base_offsets, sig, scales)
     bx = sc.boxes
-    return _rect_gap(c[..., None, :], y[..., None], _FH, bx.centres, bx.yaw,
+    return rect_gap(c[..., None, :], y[..., None], _FH, bx.centres, bx.yaw,
                      bx.half_extents).min(axis=(0, 1))
 
 
@@ -417,7 +404,7 @@ def _place_obstacles(rng, cfg, k, path, base, shrink, sweep):
                     or m["object"] < cfg.clear_margin or m["shrunk"] < cfg.clear_margin
                     or m["shrunk_node"] < BASE_RADIUS or m["unshrunk_depth"] < cfg.touch_margin):
                 continue
-            if any(_rect_gap(ob.center, ob.yaw, ob.half_extents, o.center, o.yaw,
+            if any(rect_gap(ob.center, ob.yaw, ob.half_extents, o.center, o.yaw,
                              o.half_extents) < cfg.obstacle_gap for o in placed):
                 continue
             placed.append(ob)
