@@ -72,6 +72,12 @@ def _as_sigma(sigma) -> np.ndarray:
     return s
 
 
+def wrap_angle(x: np.ndarray) -> np.ndarray:
+    """Angles (rad) wrapped to [-pi, pi) (real arithmetic; the segment-heading offsets that it
+    wraps are far from +-pi)."""
+    return np.remainder(x + np.pi, 2.0 * np.pi) - np.pi
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
@@ -373,7 +379,7 @@ class PiecewiseLinearBaseline(Baseline):
         seg = np.clip(np.searchsorted(self._s, sigma, side="right") - 1, 0, len(self._v) - 1)
         ref = self._theta[seg]
         raw = np.arctan2(d1[..., 1], d1[..., 0])
-        return ref + np.angle(np.exp(1j * (raw - ref)))
+        return ref + wrap_angle(raw - ref)
 
     def arc_length(self, sigma_a: float, sigma_b: float) -> float:
         a, b = float(_as_sigma(sigma_a)), float(_as_sigma(sigma_b))

@@ -12,7 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .baseline import Baseline, BaselineState, PiecewiseLinearBaseline, _ramp_terms, baseline_state
+from .baseline import (
+    Baseline,
+    BaselineState,
+    PiecewiseLinearBaseline,
+    _ramp_terms,
+    baseline_state,
+    wrap_angle,
+)
 
 __all__ = ["BaselineBatch"]
 
@@ -112,7 +119,7 @@ class BaselineBatch:
             seg = np.sum(s[..., None] >= cs, axis=-1)
             ref = np.take_along_axis(theta, seg.reshape(len(envs), -1), axis=1).reshape(s.shape)
             raw = np.arctan2(x1[..., 1], x1[..., 0])
-            return ref + np.angle(np.exp(1j * (raw - ref)))
+            return ref + wrap_angle(raw - ref)
 
         return baseline_state(s, x0, x1, x2, x3, heading)
 

@@ -209,12 +209,16 @@ class StepOutcome:
     failure: np.ndarray
 
 
+_BASELINE_FIELDS = tuple(f.name for f in fields(BaselineState))
+_REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceState))
+
+
 def _take(b: BaselineState, index) -> BaselineState:
-    return BaselineState(*(getattr(b, f.name)[index] for f in fields(b)))
+    return BaselineState(*(getattr(b, f)[index] for f in _BASELINE_FIELDS))
 
 
 def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
-    return ReferenceState(*(getattr(ref, f.name)[index] for f in fields(ref)))
+    return ReferenceState(*(getattr(ref, f)[index] for f in _REFERENCE_FIELDS))
 
 
 class TransportTask:
@@ -377,21 +381,27 @@ class TransportTask:
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
         valid = self.obstacles.valid[rows]
-        obstacles = bool(valid.any())
-        n_rows = H + 1 + (H + la if obstacles else 0)
-        step = np.arange(n_rows, dtype=float)[None, None, :, None] * (T * v_s)[:, None, None, None]
-        sig = np.minimum(sigma[:, :, None, :] + step, end[:, None, None, None])  # (R, 2, rows, n)
+        step = np.arange(H + 1, dtype=float)[None, None, :, None] * (T * v_s)[:, None, None, None]
+        sig = np.minimum(sigma[:, :, None, :] + step, end[:, None, None, None])  # (R, 2, H+1, n)
         b = self.baselines.evaluate(sig, rows)
         near = np.zeros((R, H + 1), dtype=bool)
-        if obstacles:  # the unshrunk base formation now and ahead
+        if valid.any():  # the unshrunk base formation now and la steps past the preview
             a = self._tr_a[rows]
-            unshrunk = compose_nodes(_take(b, (slice(None), 1)), self._base_off[rows][:, None],
-                                     0.0, 0.0, a[:, None, None], 0.0, 0.0, uniform=True).pos
+            ahead = np.arange(H + 1, H + 1 + la, dtype=float)[None, :, None] * (T * v_s)[
+                :, None, None]
+            extra = self.baselines.evaluate(
+                np.minimum(sigma[:, 1:2, :] + ahead, end[:, None, None]), rows
+            )  # (R, la, n)
+            base_now = _take(b, (slice(None), 1))  # (R, H+1, n)
+            bb = BaselineState(*(np.concatenate([getattr(base_now, f), getattr(extra, f)], 1)
+                                 for f in _BASELINE_FIELDS))
+            unshrunk = compose_nodes(bb, self._base_off[rows][:, None], 0.0, 0.0,
+                                     a[:, None, None], 0.0, 0.0, uniform=True).pos
             ob = self.obstacles
             d = signed_distance_to_boxes(unshrunk, ob.centre[rows][:, None, None],
                                          ob.half[rows][:, None, None], ob.yaw[rows][:, None, None])
             close = (d <= self._range[rows][:, None, None, None]) & valid[:, None, None, :]
-            hit = close.any(axis=(2, 3))  # (R, rows)
+            hit = close.any(axis=(2, 3))  # (R, H + 1 + la)
             for j in range(H + 1):
                 near[:, j] = hit[:, j : j + la + 1].any(axis=1)
         counts = np.empty((R, H + 2), dtype=np.int64)
@@ -404,7 +414,7 @@ class TransportTask:
             1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
         )
         rates = np.diff(scales, axis=1) / T  # (R, H + 1)
-        now = _take(b, (slice(None), slice(None), slice(0, H + 1)))  # (R, 2, H+1, n)
+        now = b  # (R, 2, H+1, n)
         sd = np.where(now.sigma < end[:, None, None, None], v_s[:, None, None, None], 0.0)
         sd[:, :, 0] = self._rate[rows]
         ee = compose_nodes(_take(now, (slice(None), 0)), self._ee_off[rows][:, None],
