@@ -217,3 +217,41 @@ def test_pybullet_batch_equals_singles(workers):
             np.testing.assert_allclose(rew[b], steps[k]["reward"], rtol=0, atol=1e-12)
             assert trunc[b] == steps[k]["trunc"]
     batch.close()
+
+
+def test_batched_detection_equals_the_single_structure_prediction():
+    """The task's detection (bounding-circle prefilter + exact distances) against
+    ``geometry.predict_detections`` on every env of a procedural batch and Example B."""
+    from nmm_envs.task.geometry import predict_detections
+    from nmm_envs.task.virtual_structure import VirtualStructure
+
+    rng = np.random.default_rng(0)
+    for maker in (lambda: nmm_envs.make_env("example_b", num_envs=6),
+                  lambda: nmm_envs.make_env("procedural", num_envs=6,
+                                            procedural_config=ProceduralConfig(
+                                                n_robots=4, n_obstacles=(3, 4)))):
+        env = maker()
+        env.reset(seed=1)
+        task = env.core.task
+        checked = hits = 0
+        for _ in range(40):
+            ends = np.array([sc.sigma_end for sc in env.scenarios])
+            # away from the end, where the task caps sigma and predict_detections does not
+            task._sigma = rng.uniform(0, 0.8, (6, 2, env.n_agents)) * ends[:, None, None]
+            refs_b = task.baselines.evaluate(
+                np.minimum(task._sigma[:, :, None, :] + np.arange(task.horizon + 1)[
+                    None, None, :, None] * (task.T * task._v_s)[:, None, None, None],
+                    ends[:, None, None, None]))
+            near = task._detect(slice(None), refs_b, task._sigma, task._v_s, task._sigma_end,
+                                task.obstacles.valid)
+            for b, sc in enumerate(env.scenarios):
+                vs = VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s)
+                tr = sc.transform
+                want = predict_detections(vs, task._sigma[b, 1], sc.boxes, tr.detection_range,
+                                          sc.control_period, task.horizon + 1,
+                                          tr.lookahead_steps, scale=tr.a)
+                np.testing.assert_array_equal(near[b], want)
+                checked += 1
+                hits += int(want.any())
+        assert checked == 240 and 0 < hits < checked  # both outcomes occurred
+        env.close()

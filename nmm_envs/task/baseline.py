@@ -276,11 +276,16 @@ def example_a_baseline(sigma_end: float = 100.0) -> FunctionBaseline:
     return FunctionBaseline(pos, d1, d2, d3, sigma_start=0.0, sigma_end=sigma_end)
 
 
+def _ramp(x: np.ndarray, w: np.ndarray):
+    """The window coordinate t and the smoothed ramp g(x) for window widths w (broadcast)."""
+    t = np.clip(x / w + 0.5, 0.0, 1.0)
+    return t, np.where(t >= 1.0, x, w * t**4 * (t * t - 3.0 * t + 2.5))
+
+
 def _ramp_terms(x: np.ndarray, w: np.ndarray):
     """Smoothed ramp g(x) and derivatives g', g'', g''' for window widths w (broadcast)."""
-    t = np.clip(x / w + 0.5, 0.0, 1.0)
+    t, g = _ramp(x, w)
     inside = (t > 0.0) & (t < 1.0)
-    g = np.where(t >= 1.0, x, w * t**4 * (t * t - 3.0 * t + 2.5))
     g1 = t**3 * (t * (6.0 * t - 15.0) + 10.0)
     g2 = np.where(inside, 30.0 * t**2 * (t - 1.0) ** 2 / w, 0.0)
     g3 = np.where(inside, 60.0 * t * (2.0 * t - 1.0) * (t - 1.0) / w**2, 0.0)

@@ -16,6 +16,7 @@ from .baseline import (
     Baseline,
     BaselineState,
     PiecewiseLinearBaseline,
+    _ramp,
     _ramp_terms,
     baseline_state,
     wrap_angle,
@@ -84,6 +85,21 @@ class BaselineBatch:
             self._cs[i, :c], self._w[i, :c], self._dv[i, :c] = b._s[1:-1], b._w, b._dv
             self._theta[i, : c + 1] = b._theta
             self._theta[i, c + 1 :] = b._theta[-1]
+
+    def position(self, sigma: np.ndarray, rows=slice(None)) -> np.ndarray:
+        """X_r0 (R, ..., 2) at ``sigma`` (R, ...) (env ``rows[r]``'s baseline), m."""
+        s = np.asarray(sigma, dtype=float)
+        if self._mode == "shared":
+            return self._items[0].position(s)
+        envs = np.arange(len(self._items))[rows]
+        if self._mode == "loop":
+            return np.stack([self._items[b].position(s[i]) for i, b in enumerate(envs)])
+        lead = (len(envs),) + (1,) * (s.ndim - 1)
+        _, g = _ramp(s[..., None] - self._cs[rows].reshape(lead + (-1,)),
+                     self._w[rows].reshape(lead + (-1,)))
+        dv = self._dv[rows].reshape(lead + self._dv.shape[1:])
+        return self._p0[rows].reshape(lead + (2,)) + (s - self._s0[rows].reshape(lead))[
+            ..., None] * self._v0[rows].reshape(lead + (2,)) + np.einsum("...c,...cd->...d", g, dv)
 
     def evaluate(self, sigma: np.ndarray, rows=slice(None)) -> BaselineState:
         """All baseline quantities at ``sigma`` (R, ...): env ``rows[r]``'s at ``sigma[r]``.

@@ -282,6 +282,7 @@ class TransportTask:
         self.adjacency = np.zeros((B, n, n), dtype=bool)
         self._edges = self.adjacency.copy()
         self._n_edges = z.copy()
+        self._base_radius = z.copy()
         self._refs = None
         self.reset_envs(np.arange(B), scenarios)
 
@@ -311,6 +312,7 @@ class TransportTask:
         adj = sc.adjacency
         self.adjacency[b] = adj
         self._edges[b] = np.triu(adj, 1)
+        self._base_radius[b] = float(np.hypot(sc.base_offsets[:, 0], sc.base_offsets[:, 1]).max())
         self._n_edges[b] = self._edges[b].sum()
         self.obstacles.set(b, sc.obstacles)
 
@@ -323,7 +325,8 @@ class TransportTask:
                 raise ValueError("reset_envs needs one scenario per env index")
             for name in ("_ee_off", "_base_off", "_sigma_end", "_v_s", "_gamma", "_w_pos",
                          "_w_vel", "_tr_a", "_tr_b", "_tr_L", "_range", "_tol", "_u_max",
-                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges"):
+                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges",
+                         "_base_radius"):
                 setattr(self, name, getattr(self, name).copy())
             for b, sc in zip(index, scenarios, strict=True):
                 self._load(int(b), sc)
@@ -377,7 +380,7 @@ class TransportTask:
 
     def _references(self, rows):
         """References now and H steps ahead, and this step's detection flags, for ``rows``."""
-        H, T, la = self.horizon, self.T, self.lookahead
+        H, T = self.horizon, self.T
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
         valid = self.obstacles.valid[rows]
@@ -385,25 +388,8 @@ class TransportTask:
         sig = np.minimum(sigma[:, :, None, :] + step, end[:, None, None, None])  # (R, 2, H+1, n)
         b = self.baselines.evaluate(sig, rows)
         near = np.zeros((R, H + 1), dtype=bool)
-        if valid.any():  # the unshrunk base formation now and la steps past the preview
-            a = self._tr_a[rows]
-            ahead = np.arange(H + 1, H + 1 + la, dtype=float)[None, :, None] * (T * v_s)[
-                :, None, None]
-            extra = self.baselines.evaluate(
-                np.minimum(sigma[:, 1:2, :] + ahead, end[:, None, None]), rows
-            )  # (R, la, n)
-            base_now = _take(b, (slice(None), 1))  # (R, H+1, n)
-            bb = BaselineState(*(np.concatenate([getattr(base_now, f), getattr(extra, f)], 1)
-                                 for f in _BASELINE_FIELDS))
-            unshrunk = compose_nodes(bb, self._base_off[rows][:, None], 0.0, 0.0,
-                                     a[:, None, None], 0.0, 0.0, uniform=True).pos
-            ob = self.obstacles
-            d = signed_distance_to_boxes(unshrunk, ob.centre[rows][:, None, None],
-                                         ob.half[rows][:, None, None], ob.yaw[rows][:, None, None])
-            close = (d <= self._range[rows][:, None, None, None]) & valid[:, None, None, :]
-            hit = close.any(axis=(2, 3))  # (R, H + 1 + la)
-            for j in range(H + 1):
-                near[:, j] = hit[:, j : j + la + 1].any(axis=1)
+        if valid.any():
+            near = self._detect(rows, b, sigma, v_s, end, valid)
         counts = np.empty((R, H + 2), dtype=np.int64)
         counts[:, 0] = self.count[rows]
         L = self._tr_L[rows]
@@ -427,6 +413,47 @@ class TransportTask:
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
                           sigma[:, 1].copy())
         return refs, near[:, 0]
+
+    def _detect(self, rows, b: BaselineState, sigma, v_s, end, valid) -> np.ndarray:
+        """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
+        base formation's nodes at steps k + j .. k + j + lookahead (j = 0 .. H).
+
+        A bounding-circle test on the baseline points (a node lies within ``a max |l_i|`` of
+        its baseline point, a box within its bounding radius of its centre) skips the envs
+        that no obstacle can reach; the others get the exact node-to-box signed distances.
+        """
+        H, T, la = self.horizon, self.T, self.lookahead
+        R = len(sigma)
+        ahead = np.arange(H + 1, H + 1 + la, dtype=float)[None, :, None] * (T * v_s)[
+            :, None, None]
+        sig_ext = np.minimum(sigma[:, 1:2, :] + ahead, end[:, None, None])  # (R, la, n)
+        ob = self.obstacles
+        centre, half, yaw = ob.centre[rows], ob.half[rows], ob.yaw[rows]
+        a = self._tr_a[rows]
+        reach = a * self._base_radius[rows] + self._range[rows]  # (R,)
+        path = np.concatenate([b.pos[:, 1], self.baselines.position(sig_ext, rows)], axis=1)
+        gap = path[:, :, :, None, :] - centre[:, None, None]  # (R, rows, n, K, 2)
+        limit = (reach[:, None] + ob.radius[rows]) ** 2  # (R, K)
+        maybe = (np.einsum("...d,...d->...", gap, gap) <= limit[:, None, None]) & valid[
+            :, None, None]
+        cand = np.nonzero(maybe.any(axis=(1, 2, 3)))[0]
+        near = np.zeros((R, H + 1), dtype=bool)
+        if not len(cand):
+            return near
+        sub = np.arange(len(self._sigma))[rows][cand]
+        extra = self.baselines.evaluate(sig_ext[cand], sub)  # (C, la, n)
+        now = _take(b, (cand, 1))  # (C, H + 1, n)
+        both = BaselineState(*(np.concatenate([getattr(now, f), getattr(extra, f)], 1)
+                               for f in _BASELINE_FIELDS))
+        unshrunk = compose_nodes(both, self._base_off[sub][:, None], 0.0, 0.0,
+                                 a[cand][:, None, None], 0.0, 0.0, uniform=True).pos
+        d = signed_distance_to_boxes(unshrunk, centre[cand][:, None, None],
+                                     half[cand][:, None, None], yaw[cand][:, None, None])
+        close = (d <= self._range[sub][:, None, None, None]) & valid[cand][:, None, None, :]
+        hit = close.any(axis=(2, 3))  # (C, H + 1 + la)
+        for j in range(H + 1):
+            near[cand, j] = hit[:, j : j + la + 1].any(axis=1)
+        return near
 
     # ------------------------------------------------------------------------------------
     def advance(self, prev: BatchState, new: BatchState, actions: np.ndarray,
