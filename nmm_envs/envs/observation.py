@@ -143,10 +143,10 @@ class ObservationLayout:
         time_left : ndarray (B,)
         """
         B, n = s.ee_pos.shape[:2]
-        out = np.zeros((B, n, self.size), dtype=np.float64)
+        out = np.zeros((B, n, self.size), dtype=np.float32)  # values are rounded once, here
 
         def put(name, value):
-            out[:, :, self.slices[name]] = np.asarray(value, dtype=np.float64).reshape(B, n, -1)
+            out[:, :, self.slices[name]] = np.reshape(value, (B, n, -1))
 
         put("ee_pos", s.ee_pos)
         put("ee_vel", s.ee_vel)
@@ -196,7 +196,7 @@ class ObservationLayout:
         grasp[..., 2] = np.linalg.norm(s.grasp_force, axis=-1)
         grasp[..., 3] = s.grasp_intact[:, None]
         put("grasp", grasp)
-        return out.astype(np.float32)
+        return out
 
     def _neighbours(self, s: BatchState, adjacency: np.ndarray):
         """Which robot fills each neighbour slot (B, n, M) and the slot's mask (B, n, M)."""
