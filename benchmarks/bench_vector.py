@@ -2,15 +2,17 @@
 
 Random actions; observations, rewards and auto-reset included. For each batch size B:
 agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 16
-agents (a different instance per env), bytes of env state per env (the core's arrays after a
-step, measured with ``tracemalloc``), and, when ``vmas`` is installed (``pip install vmas``),
+agents (a different instance per env; up to ``--max-procedural`` envs, since the reset draws
+every instance), bytes of env state per env (traced with ``tracemalloc`` after one step, at
+``min(B, 256)`` envs), and, when ``vmas`` is installed (``pip install vmas``),
 VMAS's ``transport`` scenario with 3 agents at the same B (``torch.set_num_threads(1)``,
 CPU). Also the single-env (B = 1) overhead of the env layer over its world: PettingZoo
 ``ExampleA-v0`` step time vs ``BatchIdealWorld.step`` alone with the same commands.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
-Medians over ``--runs`` repeats; each repeat times ``--seconds`` of stepping after a warm-up.
+Medians over ``--runs`` timing windows of ``--seconds`` each, on one env per (kind, B) after a
+warm-up.
 """
 
 from __future__ import annotations
@@ -39,25 +41,29 @@ def _ours(kind: str, B: int):
     return nmm_envs.make_env("procedural", num_envs=B, procedural_config=cfg)
 
 
-def time_ours(kind: str, B: int, seconds: float) -> tuple[float, int]:
-    """(agent-steps/s, env steps) of one repeat."""
+def time_ours(kind: str, B: int, seconds: float, runs: int) -> list[float]:
+    """Agent-steps/s of ``runs`` timing windows of ``seconds`` on one env (built once: a
+    procedural batch draws B scenarios at its reset, which is not what is timed)."""
     env = _ours(kind, B)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (8, B, env.n_agents, 4))
     for k in range(3):
         env.step(acts[k])
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds or steps < 3:
-        env.step(acts[steps % 8])
-        steps += 1
-    wall = time.perf_counter() - start
-    n = env.n_agents
+    out = []
+    for _ in range(runs):
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds or steps < 3:
+            env.step(acts[steps % 8])
+            steps += 1
+        out.append(steps * B * env.n_agents / (time.perf_counter() - start))
     env.close()
-    return steps * B * n / wall, steps
+    return out
 
 
 def bytes_per_env(kind: str, B: int) -> float:
+    """Traced bytes per env of a batch of ``min(B, 256)`` envs after one step."""
+    B = min(B, 256)
     tracemalloc.start()
     env = _ours(kind, B)
     env.reset(seed=0)
@@ -119,6 +125,8 @@ def main(argv=None) -> None:
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
     p.add_argument("--kinds", nargs="+", default=["example_a", "procedural_n5", "procedural_n16"])
+    p.add_argument("--max-procedural", type=int, default=1024,
+                   help="largest procedural batch (its reset draws B scenarios, ~20-70 ms each)")
     args = p.parse_args(argv)
     rows = []
     jobs = [(k, B) for B in args.batches for k in args.kinds + ["vmas"]]
@@ -129,7 +137,9 @@ def main(argv=None) -> None:
                 continue
             rows.append((kind, B, statistics.median(vals), None))
             continue
-        vals = [time_ours(kind, B, args.seconds)[0] for _ in range(args.runs)]
+        if kind.startswith("procedural") and B > args.max_procedural:
+            continue
+        vals = time_ours(kind, B, args.seconds, args.runs)
         rows.append((kind, B, statistics.median(vals), bytes_per_env(kind, B)))
     print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}")
     vmas_at = {B: v for k, B, v, _ in rows if k == "vmas"}
