@@ -322,3 +322,40 @@ def test_scale_matrix_forms():
     assert np.array_equal(as_scale_matrix([1.0, 2.0]), np.diag([1.0, 2.0]))
     assert as_scale_matrix(np.ones(5)).shape == (5, 2, 2)
     assert as_scale_matrix(np.ones((5, 2, 2))).shape == (5, 2, 2)
+
+
+def test_served_reference_velocity_is_the_derivative_of_the_served_position():
+    """Eq. 27 active (Example B) and the robots lagging (zero commands): the velocity served
+    with each node agrees with the central difference of its served positions to the
+    discretisation error (the positions' second difference), while eq. 27 moves sigma well
+    away from its nominal rate."""
+    import warnings
+
+    from nmm_envs.envs.coop_transport import CoopTransportEnv
+    from nmm_envs.task.virtual_structure import VirtualStructure
+
+    env = CoopTransportEnv("example_b", backend="ideal", action_format="flat", max_cycles=300)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env.reset(seed=0)
+    T, sc = env.scenario.control_period, env.scenario
+    pos, vel, sig = [], [], []
+    zero = {a: np.zeros(4, np.float32) for a in env.possible_agents}
+    for _ in range(120):
+        refs = env.task.references
+        pos.append(np.stack([refs.ee.pos, refs.base.pos]))
+        vel.append(np.stack([refs.ee.vel, refs.base.vel]))
+        sig.append(np.stack([refs.sigma_ee, refs.sigma_base]))
+        env.step(zero)
+    pos, vel, sig = map(np.array, (pos, vel, sig))  # (K, 2, n, 2), ..., (K, 2, n)
+    central = (pos[2:] - pos[:-2]) / (2 * T)
+    second = np.linalg.norm(pos[2:] - 2 * pos[1:-1] + pos[:-2], axis=-1) / (2 * T)
+    err = np.linalg.norm(central - vel[1:-1], axis=-1)
+    assert np.all(err <= second + 2e-4), float((err - second).max())
+    rate = np.diff(sig, axis=0) / T
+    assert np.abs(rate - sc.v_s).max() > 0.5 * sc.v_s  # the correction is active
+    # the nominal rate's velocity (what was served before) misses the positions' derivative
+    nominal = VirtualStructure(sc.baseline, sc.ee_offsets, sc.v_s).nodes(sig[1:-1, 0]).vel
+    miss = np.linalg.norm(central[:, 0] - nominal, axis=-1)
+    assert np.median(miss) > 10 * np.median(err[:, 0])
+    env.close()
