@@ -6,9 +6,13 @@ Names:
 * ``"consensus"`` (DESIGN.md's law, absolute velocity damping) and ``"consensus_ff"`` (the
   same with the reference velocity fed forward): :mod:`policies.consensus`;
 * ``"dmpc"``: :class:`policies.dmpc.DistributedMPC` (the GPNN-based distributed MPC);
-* ``"sb3:PATH"``: a saved stable-baselines3 model (a ``.zip``, or a training output folder
-  holding ``model.zip``), loaded through
-  ``policies.learned.LearnedPolicy.load(path, scenario, layout, action_format)``.
+* ``"sb3:PATH"``: a learned policy as a data-only checkpoint (a folder holding ``policy.pt`` +
+  ``policy.json``, as ``baselines.train`` writes; loading it cannot run code), through
+  ``policies.learned.LearnedPolicy.load(path, scenario, layout, action_format)``; an SB3
+  ``.zip`` given here is refused;
+* ``"sb3-unsafe:PATH"``: a stable-baselines3 ``.zip`` (or a folder holding ``model.zip``),
+  loaded with ``allow_pickle=True``: unpickling runs whatever code the file carries, so use it
+  only for files you trust (a warning is issued).
 
 Nothing is imported until a name is resolved, so a missing optional policy (its module not
 written yet, or stable-baselines3 not installed) only fails when it is asked for, with a
@@ -18,8 +22,9 @@ written yet, or stable-baselines3 not installed) only fails when it is asked for
 Every spec carries a fingerprint that keys the result cache: for reference policies the hash
 of the source of the policy's module and of the modules of its package that it imports,
 transitively (editing ``policies/gpnn.py`` invalidates cached ``dmpc`` results, not
-``consensus`` ones), for ``sb3:PATH`` the hash of the model file, its observation
-statistics (``*.obs_norm.npz``) and its training ``config.json`` where present.
+``consensus`` ones), for ``sb3:PATH`` the hash of ``policy.pt`` and ``policy.json``
+(``sb3-unsafe:``: the zip and its ``*.obs_norm.npz``) and the training ``config.json`` where
+present.
 """
 
 from __future__ import annotations
@@ -51,9 +56,10 @@ REFERENCE_POLICIES = {
 }
 """Reference policy name -> (module, class), imported on first use."""
 SB3_PREFIX = "sb3:"
+SB3_UNSAFE_PREFIX = "sb3-unsafe:"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-"""Where shipped SB3 checkpoints live (``*.zip`` or folders holding ``model.zip``); they join
-the default policy list."""
+"""Where shipped checkpoints live (data-only folders holding ``policy.json`` + ``policy.pt``);
+they join the default policy list. SB3 zips there are never loaded automatically."""
 
 
 class PolicyError(ValueError):
@@ -138,7 +144,8 @@ class PolicySpec:
             ) from exc
         try:
             return LearnedPolicy.load(
-                self.target, base.scenario, base.observation_layout, base.action_format
+                self.target, base.scenario, base.observation_layout, base.action_format,
+                allow_pickle=bool(self.kwargs.get("allow_pickle", False)),
             )
         except Exception as exc:  # noqa: BLE001 - any load failure is reported as incompatible
             raise PolicyError(
@@ -182,6 +189,9 @@ def _reference_fingerprint(name: str) -> str:
 
 def _model_files(model: Path) -> list[Path]:
     """The model and what changes its behaviour: observation statistics, training config."""
+    if model.is_dir():  # a data-only checkpoint
+        return [f for f in (model / "policy.pt", model / "policy.json", model / "config.json")
+                if f.is_file()]
     files = [model, model.parent / (model.name.removesuffix(".zip") + ".obs_norm.npz")]
     files += [d / "config.json" for d in (model.parent, model.parent.parent)]
     return [f for f in files if f.is_file()]
@@ -197,26 +207,46 @@ def resolve(name: str) -> PolicySpec:
     """
     if not isinstance(name, str) or not name:
         raise PolicyError(f"a policy name must be a non-empty string, got {name!r}")
-    if name.startswith(SB3_PREFIX):
-        path = name[len(SB3_PREFIX) :]
-        if not path:
-            raise PolicyError("'sb3:' needs a model file: sb3:path/to/model.zip")
-        p = Path(path).expanduser()
-        if p.is_dir():
-            p = p / "model.zip"  # a training output folder
-        elif not p.is_file() and p.with_suffix(".zip").is_file():
-            p = p.with_suffix(".zip")  # SB3 saves PATH as PATH.zip
-        if not p.is_file():
-            raise PolicyError(f"policy {name!r}: model file {str(p)!r} does not exist")
-        if not os.access(p, os.R_OK):
-            raise PolicyError(f"policy {name!r}: model file {str(p)!r} is not readable")
-        return PolicySpec(name, "sb3", str(p.resolve()), _file_hash(_model_files(p)))
+    for prefix, unsafe in ((SB3_PREFIX, False), (SB3_UNSAFE_PREFIX, True)):
+        if name.startswith(prefix):
+            return _learned_spec(name, name[len(prefix) :], unsafe)
     if name in REFERENCE_POLICIES:
         return PolicySpec(name, "reference", name, _reference_fingerprint(name))
     raise PolicyError(
-        f"unknown policy {name!r}; choose from {sorted(REFERENCE_POLICIES)} or 'sb3:PATH' "
-        "(a saved stable-baselines3 model)"
+        f"unknown policy {name!r}; choose from {sorted(REFERENCE_POLICIES)}, 'sb3:PATH' "
+        "(a data-only learned checkpoint) or 'sb3-unsafe:PATH' (a trusted SB3 .zip)"
     )
+
+
+def _learned_spec(name: str, path: str, unsafe: bool) -> PolicySpec:
+    """The spec of ``sb3:PATH`` (data-only checkpoint) or ``sb3-unsafe:PATH`` (SB3 zip)."""
+    from policies.learned_format import is_data_checkpoint
+
+    prefix = SB3_UNSAFE_PREFIX if unsafe else SB3_PREFIX
+    if not path:
+        raise PolicyError(f"'{prefix}' needs a checkpoint: {prefix}path/to/checkpoint")
+    p = Path(path).expanduser()
+    if is_data_checkpoint(p) and not unsafe:
+        p = p if p.is_dir() else p.parent
+        if not os.access(p / "policy.pt", os.R_OK):
+            raise PolicyError(f"policy {name!r}: {str(p / 'policy.pt')!r} is not readable")
+        return PolicySpec(name, "sb3", str(p.resolve()), _file_hash(_model_files(p)))
+    if p.is_dir():
+        p = p / "model.zip"  # a training output folder
+    elif not p.is_file() and p.with_suffix(".zip").is_file():
+        p = p.with_suffix(".zip")  # SB3 saves PATH as PATH.zip
+    if not p.is_file():
+        raise PolicyError(f"policy {name!r}: model file {str(p)!r} does not exist")
+    if not os.access(p, os.R_OK):
+        raise PolicyError(f"policy {name!r}: model file {str(p)!r} is not readable")
+    if not unsafe:
+        raise PolicyError(
+            f"policy {name!r}: {str(p)!r} is not a data-only checkpoint (policy.pt + "
+            "policy.json); a stable-baselines3 zip unpickles objects and can run code: use "
+            f"'{SB3_UNSAFE_PREFIX}{path}' only for a file you trust"
+        )
+    return PolicySpec(name, "sb3", str(p.resolve()), _file_hash(_model_files(p)),
+                      {"allow_pickle": True})
 
 
 def available_reference_policies() -> list[str]:
@@ -240,8 +270,7 @@ def default_policies() -> list[str]:
         importlib.import_module("policies.learned")
     except ImportError:
         return names  # no adapter or no stable-baselines3: the checkpoints cannot run here
-    found = [p.parent for p in CHECKPOINT_DIR.glob("*/model.zip")]  # training output folders
-    found += list(CHECKPOINT_DIR.glob("*.zip"))
+    found = [p.parent for p in CHECKPOINT_DIR.glob("*/policy.json")]  # data-only checkpoints
     for p in sorted(found):
         try:
             p = p.relative_to(Path.cwd())

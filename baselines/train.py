@@ -78,6 +78,26 @@ def _net_arch(value: str) -> list[int]:
     return sizes
 
 
+def _reward_weights(value: str) -> dict:
+    from dataclasses import fields
+
+    from nmm_envs.task.transport import RewardWeights
+
+    names = {f.name for f in fields(RewardWeights)}
+    out = {}
+    for item in (v.strip() for v in value.split(",") if v.strip()):
+        key, _, num = item.partition("=")
+        if key not in names:
+            raise argparse.ArgumentTypeError(
+                f"unknown reward weight {key!r}; choose {sorted(names)}"
+            )
+        try:
+            out[key] = float(num)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"reward weight {item!r} needs a number") from None
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The CLI of ``python -m baselines.train``."""
     p = argparse.ArgumentParser(
@@ -119,12 +139,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-noise", type=float, default=0.0, help="std of initial positions, m")
     p.add_argument("--preview-horizon", type=int, default=5)
     p.add_argument("--obstacle-slots", type=int, default=4)
+    p.add_argument(
+        "--mixture",
+        default=None,
+        help="shared mode: train on a mixture of batched envs, NAME:ENVS items (example_a, "
+        "example_b, proc2..proc8), e.g. 'example_a:48,proc5:20'; 'default' is "
+        "baselines.mixture.DEFAULT_MIXTURE. Overrides --scenario/--n-envs/--n-robots",
+    )
+    p.add_argument(
+        "--neighbour-slots",
+        type=_positive,
+        default=None,
+        help="K nearest graph neighbours in the observation (team-size independent; default "
+        "4 with --mixture, else the full n-1 layout)",
+    )
+    p.add_argument(
+        "--reward",
+        type=_reward_weights,
+        default=None,
+        help="reward weights to override, e.g. 'delivery=1,failure=2' (RewardWeights fields)",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=0,
+        help="shared mode: evaluate on the suite's tasks (ideal backend) every K agent steps, "
+        "rows in eval.csv (0: off)",
+    )
+    p.add_argument("--eval-episodes", type=_positive, default=None,
+                   help="episodes per task per evaluation (default: the suite's)")
+    p.add_argument("--eval-max-cycles", type=_positive, default=None,
+                   help="cap evaluation episodes (default: full length)")
     p.add_argument("--net-arch", type=_net_arch, default=[64, 64], help="hidden sizes, e.g. 64,64")
     p.add_argument("--learning-rate", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--batch-size", type=_positive, default=None, help="PPO 64, SAC 256")
     p.add_argument("--n-steps", type=_positive, default=256, help="PPO rollout length per slot")
     p.add_argument("--n-epochs", type=_positive, default=10, help="PPO epochs per rollout")
+    p.add_argument("--gae-lambda", type=float, default=0.95, help="PPO GAE lambda")
+    p.add_argument("--clip-range", type=float, default=0.2, help="PPO clip range")
     p.add_argument("--ent-coef", type=float, default=0.0, help="PPO entropy coefficient")
     p.add_argument(
         "--log-std-init",
@@ -208,8 +261,26 @@ def _checkpoint_callback(every: int, n_slots: int, path: Path):
 
 
 def _make_venv(args):
+    """The training vector env and (layout, scenario label) of what it trains on."""
     from baselines.sb3_env import env_kwargs, make_central_vec_env, make_shared_vec_env
 
+    extra = {}
+    if args.reward:
+        from nmm_envs.task.transport import RewardWeights
+
+        extra["reward_weights"] = RewardWeights(**args.reward)
+    if args.mixture is not None:
+        from baselines.mixture import DEFAULT_MIXTURE, make_mixture_vec_env
+
+        if args.mode != "shared":
+            raise SystemExit("--mixture needs --mode shared (one policy for every team size)")
+        spec = DEFAULT_MIXTURE if args.mixture == "default" else args.mixture
+        venv = make_mixture_vec_env(
+            spec, neighbour_slots=args.neighbour_slots or 4, backend=args.backend,
+            max_cycles=args.max_cycles, init_noise=args.init_noise,
+            preview_horizon=args.preview_horizon, obstacle_slots=args.obstacle_slots, **extra,
+        )
+        return venv, venv.parts[0].observation_layout, f"mixture({spec})"
     kwargs = env_kwargs(
         args.scenario,
         backend=args.backend,
@@ -219,13 +290,14 @@ def _make_venv(args):
         preview_horizon=args.preview_horizon,
         obstacle_slots=args.obstacle_slots,
     )
+    kwargs.update(extra, neighbour_slots=args.neighbour_slots)
     if args.mode == "shared":
         venv = make_shared_vec_env(args.n_envs, **kwargs)
         base = venv.env
     else:
         venv = make_central_vec_env(args.n_envs, **kwargs)
         base = venv.envs[0].unwrapped.par_env
-    return venv, base
+    return venv, base.observation_layout, base.scenario.name
 
 
 def _make_model(args, venv):
@@ -251,6 +323,8 @@ def _make_model(args, venv):
             batch_size=args.batch_size or 64,
             n_epochs=args.n_epochs,
             ent_coef=args.ent_coef,
+            gae_lambda=args.gae_lambda,
+            clip_range=args.clip_range,
             policy_kwargs=dict(net_arch=dict(pi=args.net_arch, vf=args.net_arch), **extra),
             **common,
         )
@@ -307,6 +381,7 @@ def train(argv: list[str] | None = None) -> Path:
 
     from baselines.sb3_env import VecTransformObservation
     from policies.learned import save_obs_norm
+    from policies.learned_format import export_sb3_actor
 
     if args.out is None:
         name = args.scenario.replace(":", "_")
@@ -316,14 +391,22 @@ def train(argv: list[str] | None = None) -> Path:
     set_random_seed(args.seed)
     warnings.filterwarnings("ignore", message="initial state adjusted")
 
-    venv, base = _make_venv(args)
+    venv, layout, scenario_label = _make_venv(args)
+    n_teams = _n_teams(venv)
     if args.obs_transform != "none":
-        venv = VecTransformObservation(venv, base.observation_layout, args.obs_transform)
+        venv = VecTransformObservation(venv, layout, args.obs_transform)
     if args.normalize:
         venv = VecNormalize(
             venv, norm_obs=True, norm_reward=not args.no_norm_reward, gamma=args.gamma
         )
     model = _make_model(args, venv)  # seeds SB3, torch, the action space and the envs
+    command = "python -m baselines.train " + " ".join(argv if argv is not None else sys.argv[1:])
+
+    def export(out_dir: Path, extra: dict | None = None) -> None:
+        if args.mode == "shared":
+            export_sb3_actor(model, out_dir, layout, args.obs_transform,
+                             model.get_vec_normalize_env(),
+                             extra={"command": command, **(extra or {})})
 
     callbacks = []
     if not args.no_progress:
@@ -332,6 +415,10 @@ def train(argv: list[str] | None = None) -> Path:
         callbacks.append(
             _checkpoint_callback(args.checkpoint_every, venv.num_envs, args.out / "checkpoints")
         )
+    evaluator = None
+    if args.eval_every > 0 and args.mode == "shared":
+        evaluator = _eval_callback(args, layout, export)
+        callbacks.append(evaluator)
     start = time.perf_counter()
     model.learn(total_timesteps=args.total_steps, callback=CallbackList(callbacks))
     wall = time.perf_counter() - start
@@ -340,31 +427,64 @@ def train(argv: list[str] | None = None) -> Path:
     model.save(model_path)
     if args.normalize:
         save_obs_norm(model_path, venv)
-    layout = base.observation_layout
+    budget = {"agent_steps": int(model.num_timesteps),
+              "team_steps": int(model.num_timesteps * n_teams // venv.num_envs),
+              "wall_time_s": round(wall, 2)}
+    export(args.out, budget)
     config = {key: (str(v) if isinstance(v, Path) else v) for key, v in sorted(vars(args).items())}
     config.update(
-        scenario_name=base.scenario.name,
+        scenario_name=scenario_label,
         n_robots=layout.n,
-        layout={"n": layout.n, "k": layout.k, "H": layout.H, "K": layout.K, "size": layout.size},
+        layout={"n": layout.n, "k": layout.k, "H": layout.H, "K": layout.K, "size": layout.size,
+                "neighbour_slots": layout.neighbour_slots},
         observation_shape=list(model.observation_space.shape),
         action_shape=list(model.action_space.shape),
-        num_timesteps=int(model.num_timesteps),
-        team_steps=int(model.num_timesteps // (layout.n if args.mode == "shared" else 1)),
-        wall_time_s=round(wall, 2),
+        num_timesteps=budget["agent_steps"],
+        team_steps=budget["team_steps"],
+        wall_time_s=budget["wall_time_s"],
         steps_per_s=round(model.num_timesteps / max(wall, 1e-9), 1),
         versions=_versions(),
-        command="python -m baselines.train " + " ".join(argv if argv is not None else sys.argv[1:]),
+        command=command,
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     )
+    if evaluator is not None and evaluator.history:
+        config["final_eval"] = evaluator.history[-1]
     (args.out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     venv.close()
     return args.out
 
 
+def _n_teams(venv) -> int:
+    """How many envs (teams) a shared or mixture vector env steps (central: its num_envs)."""
+    parts = getattr(venv, "parts", None)
+    if parts is not None:
+        return sum(p.env.num_envs for p in parts)
+    inner = getattr(venv, "env", None)
+    return inner.num_envs if inner is not None else venv.num_envs
+
+
+def _eval_callback(args, layout, export):
+    from baselines.train_eval import EvalCallback
+
+    best = {"key": None}
+
+    def keep_best(cb, res) -> None:
+        row = cb.history[-1]
+        key = (row["success"], -row["rms_ee"])
+        if best["key"] is None or key > best["key"]:
+            best["key"] = key
+            export(args.out / "best", {"agent_steps": row["agent_steps"], "eval": row})
+
+    return EvalCallback(args.eval_every, args.out / "eval.csv", layout, args.obs_transform,
+                        layout.neighbour_slots, args.eval_episodes, args.eval_max_cycles,
+                        on_eval=keep_best)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: train, print where the model went."""
     out = train(argv)
-    print(f"saved {out / 'model.zip'} and {out / 'config.json'}")
+    print(f"saved {out / 'policy.pt'}, {out / 'policy.json'} (data-only), {out / 'model.zip'} "
+          f"(SB3, pickled) and {out / 'config.json'}")
     return 0
 
 

@@ -1,39 +1,48 @@
-"""A saved stable-baselines3 model (PPO or SAC) behind the shared :class:`Policy` interface.
+"""A trained policy (PPO or SAC, stable-baselines3) behind the shared :class:`Policy` interface.
 
-The model comes from ``python -m baselines.train`` (see :mod:`baselines.train`): a directory
-with ``model.zip`` and ``config.json``, or any ``.zip`` of it (a checkpoint under
-``checkpoints/``; its ``config.json`` is looked up next to it and one level up). The config says
-the algorithm and the mode:
+Default: a **data-only checkpoint** (:mod:`policies.learned_format`): a folder holding
+``policy.pt`` (tensors only, read with ``torch.load(weights_only=True)``, which refuses any
+other pickled object, so a crafted file cannot run code) and ``policy.json`` (architecture,
+observation statistics, observation transform and layout). ``python -m baselines.train``
+writes one into its output folder (and ``best/`` with ``--eval-every``). Inference is numpy;
+stable-baselines3 is not needed.
 
-* ``shared`` (parameter sharing): the model maps one agent's observation (``layout.size``) to
-  its action (4); :meth:`LearnedPolicy.act_array` feeds the team's ``(n, size)`` batch at once;
-* ``central``: the model maps the joint observation (``n * size``) to the joint action
-  (``4 n``); the team's observations are concatenated in agent order.
+A policy trained with ``neighbour_slots=M`` (the K nearest graph neighbours, the layout that
+does not depend on the team size) acts in an env of any team size and any neighbour layout:
+the env's neighbour rows are re-sorted nearest first (EE distance, ties by index) into M
+slots, exactly what the env itself serves with ``neighbour_slots=M``
+(:func:`to_neighbour_slots`). A policy trained on the full layout (one row per other robot)
+needs the same team size.
 
-Without a config the algorithm is found by trying PPO then SAC, and the mode from the model's
-observation size. A model trained with ``--obs-transform relative`` gets the same feature
-transform (:func:`transform_observation`) here. Models trained with ``--normalize`` carry
-their observation statistics in ``<model>.obs_norm.npz``, applied here exactly as SB3's
-``VecNormalize`` does.
+Opt-in, unsafe: an SB3 ``.zip`` (a training folder's ``model.zip`` or a checkpoint under
+``checkpoints/``) unpickles Python objects with cloudpickle on load, so a crafted file runs
+code. It is refused unless ``allow_pickle=True`` (the leaderboard's ``sb3-unsafe:PATH``), and
+then loaded with a warning. Its ``config.json`` (next to it or one level up) says the algorithm
+and the mode (``shared``: per-agent observation -> 4 actions; ``central``: joint observation
+``n * size`` -> ``4 n``), ``<model>.obs_norm.npz`` its observation statistics.
 
-Errors: a missing file raises ``FileNotFoundError`` naming the path; a file that is not a
-loadable SB3 model raises ``ValueError``; a model whose observation or action space does not
-fit the env (another team size, another layout) raises ``ValueError`` saying both shapes.
-stable-baselines3 is imported lazily, so the rest of :mod:`policies` works without it.
+Errors: a missing file raises ``FileNotFoundError`` naming the path; an SB3 zip without
+``allow_pickle``, a file that is not a loadable checkpoint, or a checkpoint whose spaces do not
+fit the env (another observation layout, another team size for a full-layout model) raise
+``ValueError`` saying why.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from .base import Policy
+from .learned_format import is_data_checkpoint, load_data_policy
 
 __all__ = [
     "OBS_TRANSFORMS",
     "LearnedPolicy",
+    "UnsafeCheckpointError",
+    "to_neighbour_slots",
     "load_config",
     "obs_norm_path",
     "save_obs_norm",
@@ -92,15 +101,67 @@ def save_obs_norm(model_path, vec_normalize) -> Path:
     return path
 
 
+class UnsafeCheckpointError(ValueError):
+    """An SB3 ``.zip`` (pickled objects) asked for without ``allow_pickle=True``."""
+
+
 def _resolve_model_path(path) -> Path:
+    """A data checkpoint's folder (or its ``policy.json``), else the SB3 zip's path."""
     p = Path(path)
+    if is_data_checkpoint(p):
+        return p if p.is_dir() else p.parent
     if p.is_dir():
         p = p / "model.zip"
     if not p.exists() and p.suffix != ".zip" and p.with_suffix(".zip").exists():
         p = p.with_suffix(".zip")  # SB3's own convention: save("x") writes x.zip
     if not p.is_file():
+        if p.name in ("policy.pt", "policy.json") or (p.parent / "policy.json").exists():
+            raise FileNotFoundError(f"incomplete data checkpoint at {p.parent}: need policy.pt "
+                                    "and policy.json")
         raise FileNotFoundError(f"no saved model at {p}")
     return p
+
+
+def to_neighbour_slots(obs: np.ndarray, layout, slots: int) -> np.ndarray:
+    """Observations (..., layout.size) re-laid into ``slots`` nearest-neighbour rows.
+
+    The result is what the env serves with ``neighbour_slots=slots``: the graph neighbours
+    (mask 1) nearest first by EE distance (ties by index, as the env orders them), masked
+    zero rows after them; every other field is copied by name.
+
+    Parameters
+    ----------
+    obs : ndarray (..., layout.size)
+    layout : ObservationLayout
+        The layout of ``obs`` (full or already slotted).
+    slots : int
+        M of the target layout.
+
+    Returns
+    -------
+    ndarray (..., target.size), float32
+    """
+    from nmm_envs.envs.observation import ObservationLayout
+
+    target = ObservationLayout(layout.n, layout.k, layout.H, layout.K, neighbour_slots=slots)
+    obs = np.asarray(obs, np.float32)
+    lead = obs.shape[:-1]
+    out = np.zeros(lead + (target.size,), np.float32)
+    for name, _ in layout.fields:
+        if name != "neighbours":
+            out[..., target.slices[name]] = obs[..., layout.slices[name]]
+    rows = layout.neighbour_rows
+    if rows and layout.n > 1:
+        nb = obs[..., layout.slices["neighbours"]].reshape(lead + (rows, -1))
+        live = nb[..., 0] > 0.5
+        dist = np.where(live, np.hypot(nb[..., 1], nb[..., 2]), np.inf)
+        order = np.argsort(dist, axis=-1, kind="stable")[..., :slots]
+        picked = np.take_along_axis(nb, order[..., None], axis=-2)
+        picked *= np.take_along_axis(live, order, axis=-1)[..., None]
+        full = np.zeros(lead + (slots, nb.shape[-1]), np.float32)
+        full[..., : picked.shape[-2], :] = picked
+        out[..., target.slices["neighbours"]] = full.reshape(lead + (-1,))
+    return out
 
 
 def load_config(model_path) -> dict | None:
@@ -124,25 +185,33 @@ def _sb3():
 
 
 class LearnedPolicy(Policy):
-    """A trained SB3 model acting for the team.
+    """A trained policy acting for the team (see the module docstring).
 
     Parameters
     ----------
     scenario, layout, action_format
         See :class:`~policies.base.Policy`.
     path : str or Path
-        The training output directory, or a model ``.zip`` (final model or checkpoint).
+        A data checkpoint (folder with ``policy.pt`` + ``policy.json``, or one of the two
+        files); with ``allow_pickle=True`` also an SB3 ``.zip`` or a folder holding
+        ``model.zip``.
     deterministic : bool
-        Act with the mean action (default) rather than sampling.
+        SB3 zips only: act with the mean action (default) rather than sampling. Data
+        checkpoints hold the deterministic actor only.
     device : str
-        torch device for inference (default ``"cpu"``).
+        SB3 zips only: torch device for inference (default ``"cpu"``).
+    allow_pickle : bool
+        Allow loading an SB3 ``.zip`` (unpickles objects: runs any code a crafted file
+        carries). Default False: such a file is refused with :class:`UnsafeCheckpointError`.
 
     Attributes
     ----------
-    model : stable_baselines3 BaseAlgorithm
-        The loaded model.
+    kind : str
+        ``"data"`` or ``"sb3-zip"``.
     algo, mode : str
-        ``"ppo"`` / ``"sac"`` and ``"shared"`` / ``"central"``.
+        ``"ppo"`` / ``"sac"`` and ``"shared"`` / ``"central"`` (data checkpoints: shared).
+    meta : dict or None
+        The ``policy.json`` content (data checkpoints).
     config : dict or None
         The training config (``config.json``), when found.
     """
@@ -157,21 +226,69 @@ class LearnedPolicy(Policy):
         path=None,
         deterministic: bool = True,
         device: str = "cpu",
+        allow_pickle: bool = False,
     ):
         super().__init__(scenario, layout, action_format)
         if path is None:
-            raise ValueError("LearnedPolicy needs path= (a training output dir or a model .zip)")
-        sb3 = _sb3()
+            raise ValueError("LearnedPolicy needs path= (a checkpoint folder or its files)")
         self.path = _resolve_model_path(path)
-        self.config = load_config(self.path)
         self.deterministic = bool(deterministic)
+        self.meta = None
+        if self.path.is_dir():
+            self._init_data()
+        elif not allow_pickle:
+            raise UnsafeCheckpointError(
+                f"{self.path} is a stable-baselines3 zip: loading it unpickles Python objects, "
+                "which runs any code a crafted file carries. Load a data-only checkpoint "
+                "(policy.pt + policy.json, written by baselines.train) instead, or, for a file "
+                "you trust, pass allow_pickle=True (leaderboard: sb3-unsafe:PATH)"
+            )
+        else:
+            warnings.warn(
+                f"loading {self.path} with pickle (allow_pickle=True): it can run arbitrary "
+                "code; only load files you trust",
+                stacklevel=2,
+            )
+            self._init_zip(device)
+
+    # -- data-only checkpoints ----------------------------------------------------------------
+    def _init_data(self) -> None:
+        self.kind = "data"
+        self.net = load_data_policy(self.path)
+        self.meta = meta = self.net.meta
+        self.config = load_config(self.path / "policy.json")
+        self.algo, self.mode = meta["algo"], "shared"
+        self.obs_transform = meta.get("obs_transform", "none")
+        if self.obs_transform not in OBS_TRANSFORMS:
+            raise ValueError(f"{self.path} names unknown obs_transform {self.obs_transform!r}")
+        want, env = meta["layout"], self.layout
+        self.slots = want.get("neighbour_slots")
+        same = (want["k"], want["H"], want["K"]) == (env.k, env.H, env.K)
+        if self.slots is None:
+            same = same and want["n"] == env.n and want["size"] == env.size
+        if not same or self.net.obs_size != want["size"] or self.net.act_size != 4:
+            raise ValueError(
+                f"checkpoint {self.path} does not fit this env: trained on layout {want} "
+                f"(observation {self.net.obs_size}, action {self.net.act_size}); the env has "
+                f"{env.n} robots, k={env.k}, H={env.H}, K={env.K}, observation {env.size}"
+                + ("" if self.slots is not None else
+                   " (a full-layout model needs the same team size; train with "
+                   "--neighbour-slots for any team size)")
+            )
+        self.name = f"{self.algo}-shared"
+
+    # -- SB3 zips (opt-in) ---------------------------------------------------------------------
+    def _init_zip(self, device: str) -> None:
+        sb3 = _sb3()
+        self.kind = "sb3-zip"
+        self.slots = None
+        self.config = load_config(self.path)
         algo = (self.config or {}).get("algo")
         if algo is not None and algo not in ("ppo", "sac"):
             raise ValueError(f"config of {self.path} names unknown algo {algo!r}")
-        candidates = [algo] if algo else ["ppo", "sac"]
         errors = []
         self.model = None
-        for name in candidates:
+        for name in [algo] if algo else ["ppo", "sac"]:
             cls = {"ppo": sb3.PPO, "sac": sb3.SAC}[name]
             try:
                 self.model = cls.load(self.path, device=device)
@@ -225,7 +342,7 @@ class LearnedPolicy(Policy):
                     f"{self.path} was trained with --normalize but {path} is missing"
                 )
             return None
-        with np.load(path) as data:
+        with np.load(path, allow_pickle=False) as data:
             norm = {k: data[k] for k in ("mean", "var", "clip_obs", "epsilon")}
         if norm["mean"].shape != self.model.observation_space.shape:
             raise ValueError(
@@ -243,11 +360,11 @@ class LearnedPolicy(Policy):
         action_format: str = "dict",
         deterministic: bool = True,
         device: str = "cpu",
+        allow_pickle: bool = False,
     ) -> LearnedPolicy:
-        """Load a saved model for ``scenario`` / ``layout`` (see the class parameters)."""
-        return cls(
-            scenario, layout, action_format, path=path, deterministic=deterministic, device=device
-        )
+        """Load a checkpoint for ``scenario`` / ``layout`` (see the class parameters)."""
+        return cls(scenario, layout, action_format, path=path, deterministic=deterministic,
+                   device=device, allow_pickle=allow_pickle)
 
     def _normalise(self, obs: np.ndarray) -> np.ndarray:
         if self._norm is None:
@@ -256,19 +373,40 @@ class LearnedPolicy(Policy):
         out = (obs - n["mean"]) / np.sqrt(n["var"] + n["epsilon"])
         return np.clip(out, -n["clip_obs"], n["clip_obs"]).astype(np.float32)
 
+    def _features(self, obs: np.ndarray) -> np.ndarray:
+        """Env observations (..., size) -> what the network was trained on."""
+        obs = transform_observation(obs, self.layout, self.obs_transform)
+        if self.kind == "data" and self.slots is not None:
+            if self.layout.neighbour_slots != self.slots or self.layout.size != self.net.obs_size:
+                obs = to_neighbour_slots(obs, self.layout, self.slots)
+        return obs
+
     def act_array(self, obs: np.ndarray) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] from the team's observations (n, layout.size)."""
         obs = np.asarray(obs, dtype=np.float64)
         n = self.layout.n
         if obs.shape != (n, self.layout.size):
             raise ValueError(f"expected observations ({n}, {self.layout.size}), got {obs.shape}")
-        obs = transform_observation(obs, self.layout, self.obs_transform)
+        return self.act_batch(obs[None])[0]
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, n, 4) from a batch of teams' observations (B, n, layout.size), at once."""
+        obs = np.asarray(obs, dtype=np.float64)
+        n = self.layout.n
+        if obs.ndim != 3 or obs.shape[1:] != (n, self.layout.size):
+            raise ValueError(f"act_batch takes observations (B, {n}, {self.layout.size}), "
+                             f"got {obs.shape}")
+        B = obs.shape[0]
+        x = self._features(obs)
+        if self.kind == "data":
+            return self.net(x.reshape(B * n, -1)).reshape(B, n, 4)
         if self.mode == "shared":
-            action, _ = self.model.predict(self._normalise(obs), deterministic=self.deterministic)
-            return np.asarray(action, dtype=np.float64).reshape(n, 4)
-        joint = self._normalise(obs.reshape(1, -1))
+            action, _ = self.model.predict(self._normalise(x.reshape(B * n, -1)),
+                                           deterministic=self.deterministic)
+            return np.asarray(action, dtype=np.float64).reshape(B, n, 4)
+        joint = self._normalise(x.reshape(B, -1))
         action, _ = self.model.predict(joint, deterministic=self.deterministic)
-        return np.asarray(action, dtype=np.float64).reshape(n, 4)
+        return np.asarray(action, dtype=np.float64).reshape(B, n, 4)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3's signature on per-agent batches (see :meth:`Policy.predict`); honours
