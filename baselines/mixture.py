@@ -173,7 +173,8 @@ class MixtureVecEnv(VecEnv):
         return [None for _ in range(self.num_envs)]
 
 
-def make_mixture_vec_env(spec, neighbour_slots: int = 4, **env_kwargs) -> MixtureVecEnv:
+def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None,
+                         **env_kwargs) -> MixtureVecEnv:
     """A :class:`MixtureVecEnv` of batched envs from a mixture spec (see :func:`parse_mixture`).
 
     Parameters
@@ -182,6 +183,8 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, **env_kwargs) -> Mixtur
         The components and their env counts.
     neighbour_slots : int
         K of every component's observation (the same for all, so the sizes agree).
+    reward_fn : callable, optional
+        Training reward (see :class:`~baselines.sb3_env.BatchAgentVecEnv`).
     **env_kwargs
         Passed to every :class:`~nmm_envs.envs.vector.BatchTransportEnv` (``backend``,
         ``max_cycles``, ``init_noise``, ``preview_horizon``, ``obstacle_slots``, ...).
@@ -193,7 +196,8 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, **env_kwargs) -> Mixtur
     parts = [
         BatchAgentVecEnv(
             BatchTransportEnv(num_envs=b, neighbour_slots=neighbour_slots,
-                              **component_kwargs(name), **env_kwargs)
+                              **component_kwargs(name), **env_kwargs),
+            reward_fn=reward_fn,
         )
         for name, b in items
     ]

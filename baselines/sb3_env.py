@@ -281,10 +281,14 @@ class BatchAgentVecEnv(VecEnv):
     Parameters
     ----------
     env : BatchTransportEnv
+    reward_fn : callable, optional
+        ``(reward (B, n), step infos) -> reward (B, n)``: a training reward in place of the
+        env's (see :mod:`baselines.rewards`); None keeps the env's.
     """
 
-    def __init__(self, env):
+    def __init__(self, env, reward_fn=None):
         self.env = env
+        self.reward_fn = reward_fn
         self.n_agents = env.n_agents
         self.observation_layout = env.observation_layout
         self._seed = None
@@ -320,6 +324,8 @@ class BatchAgentVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async()")
         obs, rew, term, trunc, info = self.env.step(self._actions)
+        if self.reward_fn is not None:
+            rew = self.reward_fn(rew, info)
         self._actions = None
         n = self.n_agents
         rewards = rew.reshape(-1).astype(np.float32)

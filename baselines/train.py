@@ -160,6 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="reward weights to override, e.g. 'delivery=1,failure=2' (RewardWeights fields)",
     )
     p.add_argument(
+        "--train-reward",
+        choices=("env", "bounded"),
+        default="env",
+        help="shared mode on the batched env: the env's reward, or 'bounded' (positive "
+        "per-step tracking reward, so failing forfeits reward; baselines.rewards)",
+    )
+    p.add_argument(
         "--eval-every",
         type=int,
         default=0,
@@ -189,11 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learning-starts", type=int, default=100, help="SAC warm-up steps")
     p.add_argument(
         "--obs-transform",
-        choices=("none", "relative"),
+        choices=("none", "relative", "tracking"),
         default="none",
         help="relative: zero the features that grow along the path (absolute positions, own "
         "path parameters, time left; neighbours' path parameters made relative), see "
-        "policies.learned.transform_observation",
+        "policies.learned.transform_observation; tracking: only own velocities and the "
+        "references relative to the own positions",
     )
     p.add_argument(
         "--normalize",
@@ -264,6 +272,11 @@ def _make_venv(args):
     """The training vector env and (layout, scenario label) of what it trains on."""
     from baselines.sb3_env import env_kwargs, make_central_vec_env, make_shared_vec_env
 
+    from baselines.rewards import TRAINING_REWARDS
+
+    reward_fn = TRAINING_REWARDS[args.train_reward]
+    if reward_fn is not None and args.mode != "shared":
+        raise SystemExit("--train-reward needs --mode shared")
     extra = {}
     if args.reward:
         from nmm_envs.task.transport import RewardWeights
@@ -278,7 +291,8 @@ def _make_venv(args):
         venv = make_mixture_vec_env(
             spec, neighbour_slots=args.neighbour_slots or 4, backend=args.backend,
             max_cycles=args.max_cycles, init_noise=args.init_noise,
-            preview_horizon=args.preview_horizon, obstacle_slots=args.obstacle_slots, **extra,
+            preview_horizon=args.preview_horizon, obstacle_slots=args.obstacle_slots,
+            reward_fn=reward_fn, **extra,
         )
         return venv, venv.parts[0].observation_layout, f"mixture({spec})"
     kwargs = env_kwargs(
@@ -293,6 +307,7 @@ def _make_venv(args):
     kwargs.update(extra, neighbour_slots=args.neighbour_slots)
     if args.mode == "shared":
         venv = make_shared_vec_env(args.n_envs, **kwargs)
+        venv.reward_fn = reward_fn
         base = venv.env
     else:
         venv = make_central_vec_env(args.n_envs, **kwargs)

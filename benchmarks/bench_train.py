@@ -1,14 +1,19 @@
-"""Training throughput: PPO with parameter sharing on ExampleA, ideal and PyBullet backends.
+"""Training throughput: PPO (parameter sharing) on the batched ideal env vs the per-env adapter.
 
-For each backend, one short fixed PPO run (``--team-steps`` env steps, default 2048, i.e.
-``2048 * 3`` agent transitions, MLP [64, 64], ``n_steps`` 256 per slot, one env, one torch
-thread) and, for reference, the same number of steps of the bare vector env with random
-actions. Prints env (team) steps per second and agent transitions per second:
+Both runs train the same PPO (MLP [64, 64], one torch thread, ``n_steps`` per slot, 4 epochs
+of 4096-sample minibatches, VecNormalize) on ExampleA with the ideal backend and 300-step
+episodes, in the same process one after the other:
 
-    python benchmarks/bench_train.py [--team-steps 2048] [--n-envs 1] [--central]
+* ``batched``: :func:`baselines.sb3_env.make_shared_vec_env` — ``--batched-envs`` envs in one
+  :class:`~nmm_envs.envs.vector.BatchTransportEnv` (one numpy step for all of them);
+* ``per-env``: :func:`baselines.sb3_env.make_pettingzoo_vec_env` — ``--per-env-envs``
+  separate PettingZoo envs stepped in a Python loop (the adapter before the batched core).
 
-``train`` includes PPO's updates; ``env only`` is the rollout side alone, so the difference is
-the learner's share.
+Each run is timed over ``--rollouts`` PPO iterations (rollout + update) after one warm-up
+iteration; the figure is agent transitions per second *including the updates*, and the
+ratio of the two. Also timed: the default training mixture (``baselines.mixture``)::
+
+    python benchmarks/bench_train.py [--rollouts 3] [--batched-envs 256] [--per-env-envs 16]
 """
 
 from __future__ import annotations
@@ -17,83 +22,70 @@ import argparse
 import time
 import warnings
 
-import numpy as np
+from tqdm.auto import tqdm
 
 
-def _venv(mode: str, backend: str, n_envs: int, max_cycles: int):
-    from baselines.sb3_env import make_central_vec_env, make_shared_vec_env
-
-    make = make_shared_vec_env if mode == "shared" else make_central_vec_env
-    return make(n_envs, scenario="example_a", backend=backend, max_cycles=max_cycles)
-
-
-def time_env_only(mode: str, backend: str, team_steps: int, n_envs: int) -> float:
-    """Seconds to step the vector env ``team_steps`` times per env with random actions."""
-    venv = _venv(mode, backend, n_envs, max_cycles=200)
-    venv.seed(0)
-    venv.reset()
-    rng = np.random.default_rng(0)
-    shape = (venv.num_envs, *venv.action_space.shape)
-    start = time.perf_counter()
-    for _ in range(team_steps // n_envs):
-        venv.step(rng.uniform(-1, 1, shape).astype(np.float32))
-    wall = time.perf_counter() - start
-    venv.close()
-    return wall
-
-
-def time_train(mode: str, backend: str, team_steps: int, n_envs: int) -> tuple[float, int]:
-    """Seconds of ``PPO.learn`` over ``team_steps`` env steps; returns (wall, timesteps)."""
+def _ppo(venv, n_steps: int):
     from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
 
-    venv = _venv(mode, backend, n_envs, max_cycles=200)
-    slots_per_env = venv.num_envs // n_envs
-    n_steps = 256
-    model = PPO(
-        "MlpPolicy",
-        venv,
-        n_steps=n_steps,
-        batch_size=64,
-        seed=0,
-        device="cpu",
-        policy_kwargs=dict(net_arch=[64, 64]),
-    )
-    total = team_steps * slots_per_env
+    venv = VecNormalize(venv, gamma=0.97)
+    return PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=4096, n_epochs=4, seed=0,
+               device="cpu", policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.0))
+
+
+def time_ppo(venv, n_steps: int, rollouts: int) -> tuple[float, int]:
+    """(agent transitions per second including updates, transitions timed) of PPO on venv."""
+    model = _ppo(venv, n_steps)
+    per_iter = n_steps * venv.num_envs
+    model.learn(total_timesteps=per_iter)  # warm-up: first reset, allocations
     start = time.perf_counter()
-    model.learn(total_timesteps=total)
+    model.learn(total_timesteps=per_iter * rollouts, reset_num_timesteps=False)
     wall = time.perf_counter() - start
-    steps = model.num_timesteps
+    steps = per_iter * rollouts
     venv.close()
-    return wall, steps
+    return steps / wall, steps
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> dict:
+    """Run the benchmark, print a table, return the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--team-steps", type=int, default=2048, help="env steps per run")
-    parser.add_argument("--n-envs", type=int, default=1)
-    parser.add_argument("--central", action="store_true", help="also time the central mode")
-    parser.add_argument("--backends", default="ideal,pybullet")
+    parser.add_argument("--rollouts", type=int, default=3, help="timed PPO iterations")
+    parser.add_argument("--batched-envs", type=int, default=256)
+    parser.add_argument("--per-env-envs", type=int, default=16)
+    parser.add_argument("--n-steps", type=int, default=32, help="rollout length per slot")
+    parser.add_argument("--no-mixture", action="store_true", help="skip the mixture run")
     args = parser.parse_args(argv)
     import torch
 
+    from baselines.mixture import DEFAULT_MIXTURE, make_mixture_vec_env
+    from baselines.sb3_env import make_pettingzoo_vec_env, make_shared_vec_env
+
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
-    modes = ["shared", "central"] if args.central else ["shared"]
-    print(
-        f"PPO on ExampleA, {args.team_steps} env steps per run, n_envs={args.n_envs}, "
-        "MLP [64, 64], n_steps 256, 1 torch thread"
-    )
-    head = ("backend", "mode", "train env st/s", "train agent st/s", "env-only env st/s")
-    print(f"{head[0]:9s} {head[1]:8s} {head[2]:>15s} {head[3]:>17s} {head[4]:>18s}")
-    for backend in args.backends.split(","):
-        for mode in modes:
-            wall, steps = time_train(mode, backend, args.team_steps, args.n_envs)
-            per_team = steps // (3 if mode == "shared" else 1)
-            env_wall = time_env_only(mode, backend, args.team_steps, args.n_envs)
-            print(
-                f"{backend:9s} {mode:8s} {per_team / wall:15.0f} {steps / wall:17.0f} "
-                f"{args.team_steps / env_wall:18.0f}"
-            )
+    kw = dict(scenario="example_a", backend="ideal", max_cycles=300)
+    runs = [
+        ("batched", f"{args.batched_envs} envs", lambda: make_shared_vec_env(args.batched_envs,
+                                                                           **kw)),
+        ("per-env", f"{args.per_env_envs} envs",
+         lambda: make_pettingzoo_vec_env(args.per_env_envs, **kw)),
+    ]
+    if not args.no_mixture:
+        runs.append(("mixture", "default", lambda: make_mixture_vec_env(
+            DEFAULT_MIXTURE, neighbour_slots=4, backend="ideal", max_cycles=300)))
+    out = {}
+    for name, size, make in tqdm(runs, desc="bench_train", leave=False):
+        rate, steps = time_ppo(make(), args.n_steps, args.rollouts)
+        out[name] = {"agent_steps_per_s": rate, "timed_steps": steps, "size": size}
+    print(f"PPO (shared, MLP [64, 64], 1 torch thread, n_steps {args.n_steps}), ideal backend, "
+          f"{args.rollouts} timed iterations")
+    print(f"{'run':8s} {'envs':>14s} {'agent st/s (incl. updates)':>28s} {'timed steps':>12s}")
+    for name, r in out.items():
+        print(f"{name:8s} {r['size']:>14s} {r['agent_steps_per_s']:28.0f} {r['timed_steps']:12d}")
+    ratio = out["batched"]["agent_steps_per_s"] / out["per-env"]["agent_steps_per_s"]
+    print(f"batched / per-env: {ratio:.1f}x")
+    out["ratio"] = ratio
+    return out
 
 
 if __name__ == "__main__":

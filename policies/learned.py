@@ -40,6 +40,7 @@ from .learned_format import is_data_checkpoint, load_data_policy
 
 __all__ = [
     "OBS_TRANSFORMS",
+    "TRACKING_FIELDS",
     "LearnedPolicy",
     "UnsafeCheckpointError",
     "to_neighbour_slots",
@@ -49,7 +50,19 @@ __all__ = [
     "transform_observation",
 ]
 
-OBS_TRANSFORMS = ("none", "relative")
+OBS_TRANSFORMS = ("none", "relative", "tracking")
+
+TRACKING_FIELDS = (
+    "ee_vel",
+    "base_vel",
+    "ee_ref_pos",
+    "ee_ref_vel",
+    "ee_ref_acc",
+    "base_ref_pos",
+    "base_ref_vel",
+    "base_ref_acc",
+)
+"""The fields the ``"tracking"`` transform keeps (the rest is zeroed)."""
 
 _INSTALL_HINT = 'learned policies need stable-baselines3: pip install "nmm_envs[rl]"'
 
@@ -69,9 +82,23 @@ def transform_observation(obs: np.ndarray, layout, kind: str = "none") -> np.nda
     zeroed, and the neighbours' path parameters become their differences to the own ones
     (masked slots stay zero). Everything else is already relative (references minus position,
     neighbours minus own, obstacles, object) and passes through.
+
+    ``"tracking"`` keeps only the own velocities and the references relative to the own
+    positions (:data:`TRACKING_FIELDS`: reference-minus-own positions, reference velocities and
+    accelerations, now and previewed) and zeroes everything else (absolute positions, heading,
+    arm angles, path parameters, formation scale, neighbours, obstacles, object, grasp). Those
+    are what a tracking law needs, and the same in every scenario family and team size; the
+    rest differs between the start of an episode and its later phases (turns, the formation's
+    transform near obstacles, the stop at the end) and between the ideal and PyBullet
+    backends, and a policy trained on short episodes extrapolates badly on it.
     """
     if kind == "none":
         return obs
+    if kind == "tracking":
+        out = np.zeros_like(obs, dtype=np.float32)
+        for name in TRACKING_FIELDS:
+            out[..., layout.slices[name]] = obs[..., layout.slices[name]]
+        return out
     if kind != "relative":
         raise ValueError(f"unknown observation transform {kind!r}; choose one of {OBS_TRANSFORMS}")
     out = np.array(obs, dtype=np.float32, copy=True)
