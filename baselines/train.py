@@ -270,9 +270,8 @@ def _checkpoint_callback(every: int, n_slots: int, path: Path):
 
 def _make_venv(args):
     """The training vector env and (layout, scenario label) of what it trains on."""
-    from baselines.sb3_env import env_kwargs, make_central_vec_env, make_shared_vec_env
-
     from baselines.rewards import TRAINING_REWARDS
+    from baselines.sb3_env import env_kwargs, make_central_vec_env, make_shared_vec_env
 
     reward_fn = TRAINING_REWARDS[args.train_reward]
     if reward_fn is not None and args.mode != "shared":
