@@ -173,7 +173,7 @@ class MixtureVecEnv(VecEnv):
         return [None for _ in range(self.num_envs)]
 
 
-def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None,
+def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None, stagger: bool = False,
                          **env_kwargs) -> MixtureVecEnv:
     """A :class:`MixtureVecEnv` of batched envs from a mixture spec (see :func:`parse_mixture`).
 
@@ -185,6 +185,8 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None,
         K of every component's observation (the same for all, so the sizes agree).
     reward_fn : callable, optional
         Training reward (see :class:`~baselines.sb3_env.BatchAgentVecEnv`).
+    stagger : bool
+        Desynchronise the envs' episodes (see :class:`~baselines.sb3_env.BatchAgentVecEnv`).
     **env_kwargs
         Passed to every :class:`~nmm_envs.envs.vector.BatchTransportEnv` (``backend``,
         ``max_cycles``, ``init_noise``, ``preview_horizon``, ``obstacle_slots``, ...).
@@ -197,7 +199,7 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None,
         BatchAgentVecEnv(
             BatchTransportEnv(num_envs=b, neighbour_slots=neighbour_slots,
                               **component_kwargs(name), **env_kwargs),
-            reward_fn=reward_fn,
+            reward_fn=reward_fn, stagger=stagger,
         )
         for name, b in items
     ]

@@ -284,11 +284,22 @@ class BatchAgentVecEnv(VecEnv):
     reward_fn : callable, optional
         ``(reward (B, n), step infos) -> reward (B, n)``: a training reward in place of the
         env's (see :mod:`baselines.rewards`); None keeps the env's.
+    stagger : bool
+        Desynchronise the envs: after every :meth:`reset`, env e's first episode is cut
+        (reported as a truncation, bootstrapped, ``terminal_observation`` set) after a random
+        number of steps, uniform in [1, its max_cycles), and the env restarts; later episodes
+        run their full length. Without it every env of the batch starts and ends together, so
+        a PPO rollout holds one phase of the episode only (all starts, then all mid-path, ...)
+        and training chases the phase. Uses the batch's core (``env.core.reset_envs``), the
+        same call the env's own auto-reset makes.
     """
 
-    def __init__(self, env, reward_fn=None):
+    def __init__(self, env, reward_fn=None, stagger: bool = False):
         self.env = env
         self.reward_fn = reward_fn
+        self.stagger = bool(stagger)
+        self._cut = np.zeros(env.num_envs, dtype=np.int64)  # 0: no cut pending
+        self._rng = np.random.default_rng()
         self.n_agents = env.n_agents
         self.observation_layout = env.observation_layout
         self._seed = None
@@ -305,11 +316,15 @@ class BatchAgentVecEnv(VecEnv):
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         self._seed = seed
+        self._rng = np.random.default_rng(seed)
         return [None if seed is None else seed + e for e in range(self.env.num_envs)]
 
     def reset(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=self._seed)
         self._seed = None
+        if self.stagger:
+            cycles = np.asarray(self.env.core.max_cycles, dtype=np.int64)
+            self._cut = self._rng.integers(1, np.maximum(cycles, 2))
         self._returns[:] = 0.0
         self._lengths[:] = 0
         self._t0 = time.perf_counter()
@@ -332,8 +347,11 @@ class BatchAgentVecEnv(VecEnv):
         self._returns += rewards
         self._lengths += 1
         done = term | trunc
-        dones = np.repeat(done, n)
         infos: list[dict] = [{} for _ in range(self.num_envs)]
+        cut = np.zeros_like(done)
+        if self.stagger and self._cut.any():
+            obs, cut = self._cut_first_episodes(obs, done, infos)
+        dones = np.repeat(done | cut, n)
         if done.any():
             final = info["final_obs"]
             summary = info["episode_summary"]
@@ -352,6 +370,24 @@ class BatchAgentVecEnv(VecEnv):
                 self._returns[e * n : (e + 1) * n] = 0.0
                 self._lengths[e] = 0
         return obs.reshape(self.num_envs, -1), rewards, dones, infos
+
+    def _cut_first_episodes(self, obs, done, infos) -> np.ndarray:
+        """Restart the envs whose staggered first episode ends now (see ``stagger``)."""
+        self._cut[done] = 0
+        cut = (self._cut > 0) & (self._lengths >= self._cut)
+        if not cut.any():
+            return obs, cut
+        n = self.n_agents
+        index = np.nonzero(cut)[0]
+        for e in index:
+            for i in range(n):
+                infos[e * n + i] = {"terminal_observation": obs[e, i].copy(),
+                                    "TimeLimit.truncated": True}
+            self._returns[e * n : (e + 1) * n] = 0.0
+            self._lengths[e] = 0
+        self._cut[index] = 0
+        self.env.core.reset_envs(index)
+        return self.env.core.observe(), cut
 
     def close(self) -> None:
         self.env.close()

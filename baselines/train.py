@@ -78,6 +78,10 @@ def _net_arch(value: str) -> list[int]:
     return sizes
 
 
+def _pi_arch(value: str) -> list[int]:
+    return [] if value == "linear" else _net_arch(value)
+
+
 def _reward_weights(value: str) -> dict:
     from dataclasses import fields
 
@@ -167,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
         "per-step tracking reward, so failing forfeits reward; baselines.rewards)",
     )
     p.add_argument(
+        "--stagger",
+        action="store_true",
+        help="batched env: cut every env's first episode at a random step so that episodes "
+        "are desynchronised (otherwise each rollout holds one phase of the episode)",
+    )
+    p.add_argument(
         "--eval-every",
         type=int,
         default=0,
@@ -178,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-max-cycles", type=_positive, default=None,
                    help="cap evaluation episodes (default: full length)")
     p.add_argument("--net-arch", type=_net_arch, default=[64, 64], help="hidden sizes, e.g. 64,64")
+    p.add_argument(
+        "--pi-arch",
+        type=_pi_arch,
+        default=None,
+        help="PPO: hidden sizes of the policy alone ('linear': none, the action mean is a "
+        "linear map of the normalised observation); the value net keeps --net-arch",
+    )
     p.add_argument("--learning-rate", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--batch-size", type=_positive, default=None, help="PPO 64, SAC 256")
@@ -291,7 +308,7 @@ def _make_venv(args):
             spec, neighbour_slots=args.neighbour_slots or 4, backend=args.backend,
             max_cycles=args.max_cycles, init_noise=args.init_noise,
             preview_horizon=args.preview_horizon, obstacle_slots=args.obstacle_slots,
-            reward_fn=reward_fn, **extra,
+            reward_fn=reward_fn, stagger=args.stagger, **extra,
         )
         return venv, venv.parts[0].observation_layout, f"mixture({spec})"
     kwargs = env_kwargs(
@@ -306,7 +323,7 @@ def _make_venv(args):
     kwargs.update(extra, neighbour_slots=args.neighbour_slots)
     if args.mode == "shared":
         venv = make_shared_vec_env(args.n_envs, **kwargs)
-        venv.reward_fn = reward_fn
+        venv.reward_fn, venv.stagger = reward_fn, args.stagger
         base = venv.env
     else:
         venv = make_central_vec_env(args.n_envs, **kwargs)
@@ -339,7 +356,11 @@ def _make_model(args, venv):
             ent_coef=args.ent_coef,
             gae_lambda=args.gae_lambda,
             clip_range=args.clip_range,
-            policy_kwargs=dict(net_arch=dict(pi=args.net_arch, vf=args.net_arch), **extra),
+            policy_kwargs=dict(
+                net_arch=dict(pi=args.net_arch if args.pi_arch is None else args.pi_arch,
+                              vf=args.net_arch),
+                **extra,
+            ),
             **common,
         )
     return SAC(

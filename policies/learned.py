@@ -106,9 +106,10 @@ def transform_observation(obs: np.ndarray, layout, kind: str = "none") -> np.nda
     own_sigma = out[..., sl["sigma"]].copy()  # (..., 2)
     for name in ("ee_pos", "base_pos", "sigma", "time_left"):
         out[..., sl[name]] = 0.0
-    if layout.n > 1:
+    rows = getattr(layout, "neighbour_rows", layout.n - 1)
+    if layout.n > 1 and rows:
         lead = out.shape[:-1]
-        nb = out[..., sl["neighbours"]].reshape(*lead, layout.n - 1, -1)
+        nb = out[..., sl["neighbours"]].reshape(*lead, rows, -1)
         nb[..., 9:11] = (nb[..., 9:11] - own_sigma[..., None, :]) * nb[..., :1]
         out[..., sl["neighbours"]] = nb.reshape(*lead, -1)
     return out

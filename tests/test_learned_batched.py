@@ -222,3 +222,67 @@ def test_registry_lists_data_checkpoints_only(run, tmp_path, monkeypatch):
     spec = registry.resolve(names[0])
     policy = spec.build(_procedural_env(8))
     assert policy.kind == "data"
+
+
+def test_stagger_desynchronises_first_episodes():
+    venv = make_mixture_vec_env("proc2:3,example_a:2", neighbour_slots=4, max_cycles=10,
+                                stagger=True)
+    venv.seed(0)
+    venv.reset()
+    ends = []
+    for _ in range(25):
+        _, _, done, infos = venv.step(np.zeros((venv.num_envs, 4), np.float32))
+        ends.append(done.copy())
+        for s in np.nonzero(done)[0]:
+            assert infos[s]["TimeLimit.truncated"] and "terminal_observation" in infos[s]
+    ends = np.array(ends)  # (steps, slots)
+    first = ends.argmax(axis=0)
+    assert len(set(first.tolist())) > 1  # envs end their first episode at different steps
+    assert (first < 9).all()
+    for s in range(venv.num_envs):  # after the cut, full 10-step episodes
+        later = np.nonzero(ends[:, s])[0]
+        assert np.all(np.diff(later) == 10)
+    venv.close()
+
+
+def test_bounded_reward_ranks_tracking_above_standing_still():
+    from baselines.rewards import bounded_tracking_reward
+
+    venv = make_mixture_vec_env("example_a:2,proc3:2", neighbour_slots=4, max_cycles=200,
+                                reward_fn=bounded_tracking_reward)
+    sl = venv.parts[0].observation_layout.slices
+
+    def pd(o):  # a plain PD law with reference feedforward on the observation
+        a = np.zeros((len(o), 4))
+        for j, p in enumerate(("ee", "base")):
+            err = o[:, sl[f"{p}_ref_pos"]][:, :2]
+            dv = o[:, sl[f"{p}_ref_vel"]][:, :2] - o[:, sl[f"{p}_vel"]]
+            a[:, 2 * j : 2 * j + 2] = err + 2 * dv + o[:, sl[f"{p}_ref_acc"]]
+        return np.clip(a, -1, 1)
+
+    totals = {}
+    for name, act in (("zero", lambda o: np.zeros((len(o), 4))), ("pd", pd)):
+        venv.seed(0)
+        obs, total = venv.reset(), 0.0
+        for _ in range(150):
+            obs, rew, _, _ = venv.step(act(obs))
+            assert np.all(np.isfinite(rew)) and rew.max() <= 2.6 + 1e-9
+            total += rew.mean()
+        totals[name] = total
+    assert totals["pd"] > 2 * totals["zero"]
+
+
+def test_tracking_transform_keeps_only_tracking_fields():
+    from policies.learned import TRACKING_FIELDS, transform_observation
+
+    env = BatchTransportEnv(2, procedural=True, procedural_config=ProceduralConfig(n_robots=3),
+                            backend="ideal", neighbour_slots=4)
+    obs, _ = env.reset(seed=0)
+    layout = env.observation_layout
+    out = layout.unpack(transform_observation(obs, layout, "tracking"))
+    raw = layout.unpack(obs)
+    for name, value in out.items():
+        if name in TRACKING_FIELDS:
+            np.testing.assert_array_equal(value, raw[name])
+        else:
+            assert not value.any(), name
