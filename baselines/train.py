@@ -9,8 +9,12 @@ Two modes:
 * ``central``: one policy on the Gymnasium joint view (``n * size`` observation, ``4 n``
   action, team-mean reward); ``--total-steps`` counts team steps.
 
-Output directory ``--out``: ``model.zip`` (the final model), ``config.json`` (every CLI
-argument, the spaces, the scenario and observation layout, versions, wall time),
+Output directory ``--out``: ``policy.pt`` + ``policy.json`` (shared mode: the data-only
+checkpoint of the final actor, what :class:`policies.learned.LearnedPolicy` loads by default),
+``best/`` (the same for the best evaluation with ``--eval-every``), ``eval.csv``,
+``model.zip`` (the final SB3 model, pickled: loadable only with ``allow_pickle=True``),
+``config.json`` (every CLI argument, the spaces, the scenario and observation layout,
+versions, wall time),
 ``model.obs_norm.npz`` with ``--normalize`` (the observation statistics the policy needs at
 inference), ``checkpoints/`` every ``--checkpoint-every`` steps, and ``tb/`` (TensorBoard) when
 tensorboard is installed. Load the result with :class:`policies.learned.LearnedPolicy`.
@@ -22,6 +26,12 @@ Examples
     python -m baselines.train --algo ppo --mode shared --scenario example_a --backend ideal \\
         --total-steps 150000 --n-envs 4 --max-cycles 200 --out runs/ppo_a
     python -m baselines.train --algo sac --mode central --scenario procedural --total-steps 20000
+    # the shipped checkpoint (baselines/checkpoints/ppo_shared_mixture/README.md): one policy
+    # for teams of 2..8 on a mixture of batched ideal envs, data-only export in runs/ship
+    python -m baselines.train --mixture default --max-cycles 400 --stagger --init-noise 0.1 \\
+        --total-steps 8000000 --n-steps 8 --batch-size 1736 --n-epochs 10 \\
+        --learning-rate 7e-4 --gamma 0.95 --log-std-init -1.5 --pi-arch 32,32 --normalize \\
+        --obs-transform tracking --train-reward bounded --eval-every 500000 --out runs/ship
 """
 
 from __future__ import annotations
