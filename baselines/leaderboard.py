@@ -4,7 +4,8 @@ Usage::
 
     python -m baselines.leaderboard                          # every available policy, default suite
     python -m baselines.leaderboard --policies zero random consensus dmpc \\
-        sb3:baselines/checkpoints/ppo.zip --suite default --workers 2 --out outputs/leaderboard
+        sb3:baselines/checkpoints/ppo_shared_mixture --suite default --workers 2
+    python -m baselines.leaderboard --suite pybullet           # the same tasks on PyBullet
     python -m baselines.leaderboard --quick                  # 150-step episodes, 1 per task
     python -m baselines.leaderboard --ray auto               # episodes as Ray tasks
     python -m baselines.leaderboard --list                   # suites, tasks, policies
@@ -257,7 +258,9 @@ def _parser() -> argparse.ArgumentParser:
         "--policies",
         nargs="+",
         metavar="NAME",
-        help=f"policy names: {', '.join(REFERENCE_POLICIES)} or sb3:PATH (default: "
+        help=f"policy names: {', '.join(REFERENCE_POLICIES)}, sb3:PATH (a data-only checkpoint "
+        "folder) or sb3-unsafe:PATH (an SB3 .zip: WARNING, loading it unpickles and can run any "
+        "code the file carries; only for files you trust) (default: "
         "every available reference policy and shipped checkpoint)",
     )
     p.add_argument("--suite", default="default", help=f"one of {sorted(SUITES)}")
@@ -351,7 +354,8 @@ def _list() -> str:
             f" max_cycles={t.max_cycles or 'scenario default'}"
             for t in s.tasks
         ]
-    lines.append(f"policies: {', '.join(REFERENCE_POLICIES)}, sb3:PATH")
+    lines.append(f"policies: {', '.join(REFERENCE_POLICIES)}, sb3:PATH (data-only checkpoint), "
+                 "sb3-unsafe:PATH (SB3 .zip; runs code from the file)")
     lines.append(f"default policies here: {', '.join(default_policies())}")
     return "\n".join(lines)
 
