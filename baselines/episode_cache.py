@@ -28,6 +28,8 @@ import tempfile
 import warnings
 from pathlib import Path
 
+from .stats import METRICS
+
 __all__ = [
     "CacheError",
     "Claims",
@@ -38,22 +40,11 @@ __all__ = [
     "validate",
 ]
 
-NONNEGATIVE = (
-    "rms_ee_err",
-    "rms_base_err",
-    "rms_ee_vel_err",
-    "rms_base_vel_err",
-    "rms_sync_err",
-    "rms_formation_err",
-    "peak_abs_u",
-    "peak_internal_force",
-    "act_time_mean_s",
-    "act_time_p95_s",
-    "wall_time_s",
-)
-"""Float fields that must be finite and >= 0."""
 COUNTS = ("steps", "collision_steps", "episode")
 """Int fields that must be >= 0."""
+NONNEGATIVE = tuple(m for m in METRICS if m not in COUNTS) + ("wall_time_s",)
+"""Float fields that must be finite and >= 0: the metrics :mod:`.stats` aggregates (but the
+counts) and the episode's wall time."""
 
 
 class CacheError(OSError):
