@@ -39,7 +39,7 @@ Rewards (per agent i, all terms <= 0 except the delivery bonus; weights in
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import fields
 
 import numpy as np
 
@@ -49,6 +49,19 @@ from ..sim.rigid_fit import transform_points
 from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
 from .geometry import signed_distance_to_boxes
+from .outcome import (
+    _SUMS,
+    FAILURES,
+    PER_AGENT_METRICS,
+    REWARD_TERMS,
+    SHARED_METRICS,
+    SUMMARY_KEYS,
+    References,
+    RewardWeights,
+    StepOutcome,
+    _splice,
+    with_scale_matrix,
+)
 from .scenario import Scenario
 from .virtual_structure import ReferenceState, compose_nodes, path_increment
 
@@ -62,152 +75,8 @@ __all__ = [
     "RewardWeights",
     "StepOutcome",
     "TransportTask",
+    "with_scale_matrix",
 ]
-
-REWARD_TERMS = (
-    "tracking",
-    "velocity",
-    "synchronisation",
-    "effort",
-    "collision",
-    "internal_force",
-    "terminal",
-)
-FAILURES = (None, "grasp_broken", "collision")
-"""Failure codes: index 0 is no failure."""
-PER_AGENT_METRICS = (
-    "ee_error",
-    "base_error",
-    "ee_velocity_error",
-    "base_velocity_error",
-    "internal_force",
-    "collision",
-    "saturation",
-)
-"""Step metrics with one value per agent, (B, n); m, m/s, N, bool, fraction."""
-SHARED_METRICS = (
-    "sync_error",
-    "formation_error",
-    "formation_scale",
-    "object_to_end",
-    "object_centroid_gap",
-)
-"""Step metrics with one value per env, (B,)."""
-_SUMS = ("ee_err", "base_err", "ee_vel_err", "base_vel_err", "sync_err", "formation_err")
-SUMMARY_KEYS = tuple(f"rms_{k}" for k in _SUMS) + (
-    "saturation_fraction",
-    "collision_steps",
-    "collision_substeps",
-    "peak_internal_force",
-    "peak_grasp_force",
-    "peak_abs_u",
-    "delivered",
-    "failure",
-    "steps",
-)
-"""Keys of an episode summary (:meth:`TransportTask.episode_summary`)."""
-
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """Weights of the reward terms (see the module docstring)."""
-
-    tracking: float = 1.0
-    velocity: float = 0.1
-    synchronisation: float = 0.1
-    effort: float = 0.01
-    collision: float = 1.0
-    internal_force: float = 0.1
-    delivery: float = 10.0
-    failure: float = 10.0
-
-    def __post_init__(self) -> None:
-        for name, value in self.__dict__.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
-                raise TypeError(f"RewardWeights.{name} must be a number, got {value!r}")
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"RewardWeights.{name} must be finite and >= 0, got {value!r}")
-
-
-@dataclass(frozen=True, eq=False)
-class References:
-    """Reference states served to the observation (B envs, n robots, H preview steps).
-
-    Attributes
-    ----------
-    ee, base : ReferenceState
-        Current references of the EE nodes and the base nodes (arrays (B, n, ...)).
-    ee_preview, base_preview : ReferenceState
-        References at steps k+1 .. k+H (arrays (B, H, n, ...)), assuming sigma advances at v_s
-        and the transform follows its predicted schedule.
-    scale : ndarray (B,)
-        Current (uniform) base formation scale Y.
-    sigma_ee, sigma_base : ndarray (B, n)
-        Current path parameters.
-    """
-
-    ee: ReferenceState
-    base: ReferenceState
-    ee_preview: ReferenceState
-    base_preview: ReferenceState
-    scale: np.ndarray
-    sigma_ee: np.ndarray
-    sigma_base: np.ndarray
-
-    def env(self, b: int) -> References:
-        """The references of env ``b`` (leading axis dropped)."""
-        return _map(self, lambda a: a[b])
-
-
-def _map(obj, f):
-    """Apply ``f`` to every array of a (nested) frozen dataclass of arrays."""
-    kw = {}
-    for fl in fields(obj):
-        v = getattr(obj, fl.name)
-        kw[fl.name] = _map(v, f) if hasattr(v, "__dataclass_fields__") else f(v)
-    return type(obj)(**kw)
-
-
-def _splice(old, rows, new):
-    """A copy of ``old`` with the envs ``rows`` replaced by ``new`` (same dataclass type)."""
-    kw = {}
-    for fl in fields(old):
-        a, b = getattr(old, fl.name), getattr(new, fl.name)
-        if hasattr(a, "__dataclass_fields__"):
-            kw[fl.name] = _splice(a, rows, b)
-        else:
-            out = np.array(a, copy=True)
-            out[rows] = b
-            kw[fl.name] = out
-    return type(old)(**kw)
-
-
-@dataclass(frozen=True, eq=False)
-class StepOutcome:
-    """What one transition produced, per env.
-
-    Attributes
-    ----------
-    rewards : ndarray (B, n)
-    reward_terms : ndarray (len(REWARD_TERMS), B, n)
-        The terms, in ``REWARD_TERMS`` order; they sum to ``rewards``.
-    per_agent : dict of str to ndarray (B, n)
-        ``PER_AGENT_METRICS``.
-    shared : dict of str to ndarray (B,)
-        ``SHARED_METRICS``.
-    terminated, delivered : ndarray (B,) of bool
-    failure : ndarray (B,) of int
-        Index into ``FAILURES`` (0: none).
-    """
-
-    rewards: np.ndarray
-    reward_terms: np.ndarray
-    per_agent: dict
-    shared: dict
-    terminated: np.ndarray
-    delivered: np.ndarray
-    failure: np.ndarray
-
 
 _BASELINE_FIELDS = tuple(f.name for f in fields(BaselineState))
 _REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceState))
@@ -570,8 +439,3 @@ class TransportTask:
             steps=int(self.steps[b]),
         )
         return out
-
-
-def with_scale_matrix(refs: References) -> References:
-    """Single-env references whose ``scale`` is the (2, 2) matrix ``Y`` (older interface)."""
-    return replace(refs, scale=float(refs.scale) * np.eye(2))
