@@ -9,7 +9,7 @@ identify it (suite version, policy and its fingerprint, task and its fingerprint
 
 Episodes of ideal-backend tasks run batched: all missing episodes of one (policy, task) in
 one :class:`~nmm_envs.envs.vector.BatchTransportEnv` (:mod:`baselines.batch_eval`). Episodes
-(or batches) run in local processes (``workers`` > 1, :class:`~concurrent.futures.
+(or batches) run (:mod:`baselines.executors`) in local processes (``workers`` > 1, :class:`~concurrent.futures.
 ProcessPoolExecutor` with the ``spawn`` start method), in this process (``workers=1``), or as
 Ray tasks (``ray_address``). The process that runs an episode writes its record to the cache
 at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
@@ -33,21 +33,17 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import multiprocessing
 import os
-import signal
-import socket
 import sys
-import threading
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .episode_cache import CacheError, Claims, atomic_write, check_writable, read_record, seal
+from .executors import EpisodeError, RayUnavailable, execute
 from .registry import PolicyError, PolicySpec, PolicyUnavailable
 from .stats import METRICS
 from .suite import Suite, Task
@@ -73,14 +69,6 @@ EPISODE_METRICS = ("delivered",) + tuple(m for m in METRICS if not m.startswith(
 """Numeric fields copied from the env's episode summary (plus ``failure``, a string or None)."""
 TIMING_FIELDS = ("act_time_mean_s", "act_time_p95_s", "wall_time_s")
 """Fields that measure time and so differ between reruns."""
-
-
-class RayUnavailable(ImportError):
-    """Ray is not installed, or its cluster cannot be reached."""
-
-
-class EpisodeError(RuntimeError):
-    """An episode raised; names the (policy, task, seed) it came from."""
 
 
 @dataclass(frozen=True)
@@ -255,27 +243,6 @@ def _run_and_store(runner, jobs, suite: Suite, keys, cache_root, batched: bool) 
     return recs
 
 
-def _worker_init(parent: int) -> None:
-    """Worker processes end when the parent dies: ``PR_SET_PDEATHSIG`` (Linux) and, as a
-    fallback, a thread that exits the process when its parent pid changes."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    if os.getppid() != parent:  # the parent died before the signal was armed
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(0.5)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
 def _check_cache_paths(cache: Cache, jobs, suite: Suite) -> None:
     """Fail before any episode runs if the cache cannot take the records of ``jobs``."""
     check_writable(cache.root, "cache folder")
@@ -317,65 +284,6 @@ def _compatibility(specs, suite: Suite) -> dict:
     for env in envs.values():
         env.close()
     return out
-
-
-def _check_reachable(address, timeout: float = 5.0) -> None:
-    """Fail fast on an explicit ``host:port`` / ``ray://host:port`` that does not answer (Ray
-    itself retries for minutes)."""
-    if address in (None, "local", "auto"):
-        return
-    hostport = address.split("://", 1)[-1].rstrip("/")
-    host, _, port = hostport.rpartition(":")
-    if not host or not port.isdigit():
-        return  # let Ray interpret it
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout).close()
-    except OSError as exc:
-        raise RayUnavailable(f"cannot reach Ray at {address!r}: {exc}") from None
-
-
-def _ray_run(items, address, on_done) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise RayUnavailable(
-            "--ray needs Ray: pip install 'ray[default]' (or the project's 'ray' extra)"
-        ) from None
-    if not ray.is_initialized():
-        _check_reachable(address)
-        try:
-            ray.init(
-                address=None if address in (None, "local") else address,
-                log_to_driver=False,
-                include_dashboard=False,
-            )
-        except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, ValueError, ...
-            raise RayUnavailable(f"cannot connect to Ray at {address!r}: {exc}") from exc
-    remote = ray.remote(num_cpus=1)(_run_and_store)
-    refs = {remote.remote(*args): group for group, args in items}
-    pending = list(refs)
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        for r in done:
-            group = refs[r]
-            try:
-                result = ray.get(r)
-            except Exception as exc:  # noqa: BLE001 - re-raised with the episode's identity
-                for p in pending:
-                    ray.cancel(p)
-                raise EpisodeError(_where(group, exc)) from exc
-            for job, rec in zip(group, result, strict=True):
-                on_done(job, rec)
-
-
-def _where(group, exc: BaseException) -> str:
-    job = group[0]
-    seeds = ", ".join(str(j.seed) for j in group)
-    what = "episode" if len(group) == 1 else "batched episodes"
-    return (
-        f"{what} (policy {job.policy.name!r}, task {job.task.task_id!r}, seed {seeds}) "
-        f"failed: {type(exc).__name__}: {exc}"
-    )
 
 
 def evaluate(
@@ -499,7 +407,7 @@ def evaluate(
                         continue
                 mine.append(i)
             items = _items(mine, jobs, keys, suite, cache_root, runner, batch_runner)
-            _execute(items, workers, ray_address, done)
+            execute(items, workers, ray_address, done)
             waiting, first = others, False
             if waiting:
                 time.sleep(0.2)  # episodes claimed by a concurrent run: wait for its records
@@ -531,42 +439,3 @@ def _items(todo, jobs, keys, suite, cache_root, runner, batch_runner) -> list:
 def _unsealed(record: dict) -> dict:
     """A record without its cache checksum (a storage detail that covers timing fields)."""
     return {k: v for k, v in record.items() if k != "checksum"}
-
-
-def _execute(items, workers: int, ray_address, done) -> None:
-    """Run ``items`` (job, args of :func:`_run_and_store`) in this process, local worker
-    processes or Ray; ``done(job, record)`` for each finished one."""
-    if not items:
-        return
-    if ray_address is not None:
-        _ray_run(items, ray_address, done)
-    elif workers == 1 or len(items) <= 1:
-        for group, args in items:
-            try:
-                recs = _run_and_store(*args)
-            except Exception as exc:
-                raise EpisodeError(_where(group, exc)) from exc
-            for job, rec in zip(group, recs, strict=True):
-                done(job, rec)
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            min(workers, len(items)),
-            mp_context=ctx,
-            initializer=_worker_init,
-            initargs=(os.getpid(),),
-        ) as pool:
-            futures = {pool.submit(_run_and_store, *args): group for group, args in items}
-            try:
-                for fut in as_completed(futures):
-                    group = futures[fut]
-                    try:
-                        recs = fut.result()
-                    except Exception as exc:
-                        raise EpisodeError(_where(group, exc)) from exc
-                    for job, rec in zip(group, recs, strict=True):
-                        done(job, rec)
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
