@@ -11,8 +11,8 @@ Episodes of ideal-backend tasks run batched: all missing episodes of one (policy
 one :class:`~nmm_envs.envs.vector.BatchTransportEnv` (:mod:`baselines.batch_eval`). Episodes
 (or batches) run (:mod:`baselines.executors`) in local processes (``workers`` > 1,
 :class:`~concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method), in this
-process (``workers=1``), or as Ray tasks (``ray_address``). The process that runs an episode writes its record to the cache
-at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
+process (``workers=1``), or as Ray tasks (``ray_address``). The process that runs an episode
+writes its record to the cache at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
 so a ``kill -9`` of the parent loses only the episodes in flight; worker processes end when
 the parent dies (``PR_SET_PDEATHSIG`` on Linux, plus a thread watching the parent pid). A rerun,
 or a run after an interruption, loads finished episodes and computes only the missing ones.
