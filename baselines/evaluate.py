@@ -7,20 +7,20 @@ internal force, steps, failure), the controller's compute time per step (time sp
 ``policy.act``: mean and 95th percentile, seconds), the episode's wall time, and the keys that
 identify it (suite version, policy and its fingerprint, task and its fingerprint, seed).
 
-Episodes of ideal-backend tasks run batched: all missing episodes of one (policy, task) in
-one :class:`~nmm_envs.envs.vector.BatchTransportEnv` (:mod:`baselines.batch_eval`). Episodes
-(or batches) run (:mod:`baselines.executors`) in local processes (``workers`` > 1,
+Episodes of ideal-backend tasks run batched: all missing episodes of one (policy, task) in one
+:class:`~nmm_envs.envs.vector.BatchTransportEnv` (:mod:`baselines.batch_eval`). Episodes (or
+batches) run (:mod:`baselines.executors`) in local processes (``workers`` > 1,
 :class:`~concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method), in this
 process (``workers=1``), or as Ray tasks (``ray_address``). The process that runs an episode
-writes its record to the cache at once, one JSON file per (policy, task, seed), atomically (temp file + :func:`os.replace`),
-so a ``kill -9`` of the parent loses only the episodes in flight; worker processes end when
-the parent dies (``PR_SET_PDEATHSIG`` on Linux, plus a thread watching the parent pid). A rerun,
-or a run after an interruption, loads finished episodes and computes only the missing ones.
-A cache entry is used only if its key matches (suite version, policy fingerprint, task
-fingerprint -- which covers episode-length caps and backend -- and a hash of the ``nmm_envs``
-source) and it passes validation and its checksum; an invalid entry is recomputed with a
-warning. Episodes are claimed before they run, so concurrent runs on one cache compute each
-episode once (one waits for the other's records); the cache folder is checked for
+writes its record to the cache at once, one JSON file per (policy, task, seed), atomically (temp
+file + :func:`os.replace`), so a ``kill -9`` of the parent loses only the episodes in flight;
+worker processes end when the parent dies (``PR_SET_PDEATHSIG`` on Linux, plus a thread watching
+the parent pid). A rerun, or a run after an interruption, loads finished episodes and computes
+only the missing ones. A cache entry is used only if its key matches (suite version, policy
+fingerprint, task fingerprint -- which covers episode-length caps and backend -- and a hash of
+the ``nmm_envs`` source) and it passes validation and its checksum; an invalid entry is
+recomputed with a warning. Episodes are claimed before they run, so concurrent runs on one cache
+compute each episode once (one waits for the other's records); the cache folder is checked for
 writability before any episode runs. See :mod:`baselines.episode_cache`.
 
 Episodes are deterministic given the seed: the env seeds its initial-state noise from it and
