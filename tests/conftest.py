@@ -1,4 +1,4 @@
-"""Shared fixtures for the simulation tests."""
+"""Shared fixtures: the simulation tests' team, the leaderboard tests' mini suite and policies."""
 
 from __future__ import annotations
 
@@ -29,3 +29,19 @@ def _fresh_placement_warnings():
 
     world.reset_placement_warnings()
     yield
+
+
+@pytest.fixture(scope="module")
+def mini():
+    """The leaderboard's test suite (two ideal-backend tasks, 2 short episodes each)."""
+    from baselines.suite import get_suite
+
+    return get_suite("mini")
+
+
+@pytest.fixture(scope="module")
+def specs():
+    """Two resolved leaderboard policies: ``zero`` and ``consensus``."""
+    from baselines.registry import resolve
+
+    return [resolve("zero"), resolve("consensus")]

@@ -36,16 +36,6 @@ def strip_timing(obj):
 
 
 @pytest.fixture(scope="module")
-def mini():
-    return get_suite("mini")
-
-
-@pytest.fixture(scope="module")
-def specs():
-    return [resolve("zero"), resolve("consensus")]
-
-
-@pytest.fixture(scope="module")
 def records(mini, specs, tmp_path_factory):
     """Every episode run on its own (the reference the batched path is compared with)."""
     cache = tmp_path_factory.mktemp("cache")

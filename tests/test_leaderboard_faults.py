@@ -17,7 +17,6 @@ from baselines import evaluate as ev
 from baselines import leaderboard
 from baselines.episode_cache import seal
 from baselines.registry import resolve
-from baselines.suite import get_suite
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
@@ -35,16 +34,6 @@ class Counter:
     def __call__(self, spec, task, seed):
         self.calls.append((spec.name, task.task_id, seed))
         return ev.run_episode(spec, task, seed)
-
-
-@pytest.fixture(scope="module")
-def mini():
-    return get_suite("mini")
-
-
-@pytest.fixture(scope="module")
-def specs():
-    return [resolve("zero"), resolve("consensus")]
 
 
 @pytest.fixture(scope="module")

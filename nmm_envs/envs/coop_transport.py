@@ -204,13 +204,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        from .core import check_int
-
-        value = check_int("max_cycles", value, 1)
-        self.core.config = type(self.core.config)(
-            **{**self.core.config.__dict__, "max_cycles": value}
-        )
-        self.core._max_cycles = np.full(1, value, dtype=np.int64)
+        self.core.set_max_cycles(value)
 
     @property
     def world(self):

@@ -15,7 +15,7 @@ every reset: env b of a batch seeded s is the single env seeded s + b, across au
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -105,6 +105,12 @@ class TransportCore:
     def max_cycles(self) -> np.ndarray:
         """Episode length of every env, steps (B,)."""
         return self._max_cycles
+
+    def set_max_cycles(self, value: int) -> None:
+        """Cap every env's episode at ``value`` steps from now on (an int >= 1)."""
+        value = check_int("max_cycles", value, 1)
+        self.config = replace(self.config, max_cycles=value)
+        self._max_cycles = np.full(self.num_envs, value, dtype=np.int64)
 
     def seed(self, seed) -> None:
         """Env b's generator from ``seed + b`` (an int), ``seed[b]`` (a sequence of B ints) or
