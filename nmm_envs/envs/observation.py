@@ -40,6 +40,9 @@ name                      shape              content
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from ..sim.batch_state import BatchState
@@ -117,6 +120,8 @@ class ObservationLayout:
             self.shapes[name] = shape
             start += size
         self.size = start
+        self._starts = np.array([self.slices[name].start for name, _ in self.fields],
+                                dtype=np.int64)  # field order, read by _fill
 
     def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Split one observation (size,) or a batch (..., size) into named, shaped views."""
@@ -144,58 +149,24 @@ class ObservationLayout:
         """
         B, n = s.ee_pos.shape[:2]
         out = np.zeros((B, n, self.size), dtype=np.float32)  # values are rounded once, here
-
-        def put(name, value):
-            out[:, :, self.slices[name]] = np.reshape(value, (B, n, -1))
-
-        put("ee_pos", s.ee_pos)
-        put("ee_vel", s.ee_vel)
-        put("base_pos", s.base_pos)
-        put("base_vel", s.base_vel)
-        put("heading", np.stack([np.cos(s.heading), np.sin(s.heading)], axis=-1))
-        put("arm_angles", np.arctan2(np.sin(s.arm_angles), np.cos(s.arm_angles)))
-        for part, own, now, ahead in (
-            ("ee", s.ee_pos, refs.ee, refs.ee_preview),
-            ("base", s.base_pos, refs.base, refs.base_preview),
-        ):
-            pos = np.concatenate([now.pos[:, None], ahead.pos], axis=1) - own[:, None]
-            vel = np.concatenate([now.vel[:, None], ahead.vel], axis=1)  # (B, H+1, n, 2)
-            put(f"{part}_ref_pos", np.swapaxes(pos, 1, 2))
-            put(f"{part}_ref_vel", np.swapaxes(vel, 1, 2))
-            put(f"{part}_ref_acc", now.acc)
-        put("sigma", np.stack([refs.sigma_ee, refs.sigma_base], axis=-1))
-        put("formation_scale", np.broadcast_to(refs.scale[:, None], (B, n)))
-        put("time_left", np.broadcast_to(np.asarray(time_left, dtype=float)[:, None], (B, n)))
         if n > 1 and self.neighbour_rows:
             idx, mask = self._neighbours(s, adjacency)  # (B, n, M) each
-            bi = np.arange(B)[:, None, None]
-            nb = np.concatenate(
-                [
-                    mask[..., None],
-                    s.ee_pos[bi, idx] - s.ee_pos[:, :, None],
-                    s.ee_vel[bi, idx],
-                    s.base_pos[bi, idx] - s.base_pos[:, :, None],
-                    s.base_vel[bi, idx],
-                    refs.sigma_ee[bi, idx][..., None],
-                    refs.sigma_base[bi, idx][..., None],
-                ],
-                axis=-1,
-            ) * mask[..., None]
-            put("neighbours", nb)
+        else:
+            idx, mask = np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0))
+        def f64(a, dtype=np.float64):
+            return np.ascontiguousarray(a, dtype=dtype)
+
+        e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
+        _fill(out, self._starts, f64(s.ee_pos), f64(s.ee_vel), f64(s.base_pos), f64(s.base_vel),
+              f64(s.heading), f64(s.arm_angles), f64(e.pos), f64(e.vel), f64(e.acc), f64(ep.pos),
+              f64(ep.vel), f64(b.pos), f64(b.vel), f64(b.acc), f64(bp.pos), f64(bp.vel),
+              f64(refs.sigma_ee), f64(refs.sigma_base), f64(refs.scale),
+              f64(time_left), f64(idx, dtype=np.int64), f64(mask),
+              f64(s.object_pose), f64(s.object_vel), f64(s.internal_force),
+              f64(s.grasp_force), f64(s.grasp_intact, dtype=np.bool_))
         if self.K and obstacles.valid.any():
-            put("obstacles", _nearest_obstacles(s.base_pos, obstacles, self.K))
-        yaw = s.object_pose[:, 2]
-        obj = np.empty((B, n, 7))
-        obj[..., :2] = s.object_pose[:, None, :2] - s.ee_pos
-        obj[..., 2] = np.cos(yaw)[:, None]
-        obj[..., 3] = np.sin(yaw)[:, None]
-        obj[..., 4:] = s.object_vel[:, None]
-        put("object", obj)
-        grasp = np.empty((B, n, 4))
-        grasp[..., :2] = s.internal_force
-        grasp[..., 2] = np.linalg.norm(s.grasp_force, axis=-1)
-        grasp[..., 3] = s.grasp_intact[:, None]
-        put("grasp", grasp)
+            out[:, :, self.slices["obstacles"]] = _nearest_obstacles(
+                s.base_pos, obstacles, self.K).reshape(B, n, -1)
         return out
 
     def _neighbours(self, s: BatchState, adjacency: np.ndarray):
@@ -244,3 +215,66 @@ def _nearest_obstacles(points: np.ndarray, ob: PaddedObstacles, k: int) -> np.nd
     )
     out[..., :m, 3] = np.where(live, d, 0.0)
     return out
+
+
+@numba.njit(nogil=True)
+def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, e_vel, e_acc,
+          ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base, scale,
+          time_left, nb_idx, nb_mask, obj_pose, obj_vel, internal, grasp_force, intact
+          ):  # pragma: no cover - compiled
+    """Every field but ``obstacles`` into ``out`` (B, n, size); ``starts`` in field order."""
+    B, n = ee_pos.shape[0], ee_pos.shape[1]
+    H, k, M = ep_pos.shape[1], arm.shape[2], nb_idx.shape[2]
+    (o_ee, o_eev, o_b, o_bv, o_h, o_arm, o_erp, o_erv, o_era, o_brp, o_brv, o_bra, o_sig,
+     o_sc, o_tl, o_nb, _o_ob, o_obj, o_gr) = starts
+    for e in range(B):
+        yaw = obj_pose[e, 2]
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        for i in range(n):
+            row = out[e, i]
+            for d in range(2):
+                row[o_ee + d] = ee_pos[e, i, d]
+                row[o_eev + d] = ee_vel[e, i, d]
+                row[o_b + d] = base_pos[e, i, d]
+                row[o_bv + d] = base_vel[e, i, d]
+                row[o_erp + d] = e_pos[e, i, d] - ee_pos[e, i, d]
+                row[o_erv + d] = e_vel[e, i, d]
+                row[o_brp + d] = b_pos[e, i, d] - base_pos[e, i, d]
+                row[o_brv + d] = b_vel[e, i, d]
+                row[o_era + d] = e_acc[e, i, d]
+                row[o_bra + d] = b_acc[e, i, d]
+                for j in range(H):
+                    row[o_erp + 2 * (j + 1) + d] = ep_pos[e, j, i, d] - ee_pos[e, i, d]
+                    row[o_erv + 2 * (j + 1) + d] = ep_vel[e, j, i, d]
+                    row[o_brp + 2 * (j + 1) + d] = bp_pos[e, j, i, d] - base_pos[e, i, d]
+                    row[o_brv + 2 * (j + 1) + d] = bp_vel[e, j, i, d]
+                row[o_obj + d] = obj_pose[e, d] - ee_pos[e, i, d]
+                row[o_gr + d] = internal[e, i, d]
+            row[o_h] = math.cos(heading[e, i])
+            row[o_h + 1] = math.sin(heading[e, i])
+            for j in range(k):
+                a = arm[e, i, j]
+                row[o_arm + j] = math.atan2(math.sin(a), math.cos(a))
+            row[o_sig] = sig_ee[e, i]
+            row[o_sig + 1] = sig_base[e, i]
+            row[o_sc] = scale[e]
+            row[o_tl] = time_left[e]
+            for m in range(M):
+                w = nb_mask[e, i, m]
+                j = nb_idx[e, i, m]
+                at = o_nb + 11 * m  # NEIGHBOUR_FIELDS order
+                row[at] = w * w
+                for d in range(2):
+                    row[at + 1 + d] = (ee_pos[e, j, d] - ee_pos[e, i, d]) * w
+                    row[at + 3 + d] = ee_vel[e, j, d] * w
+                    row[at + 5 + d] = (base_pos[e, j, d] - base_pos[e, i, d]) * w
+                    row[at + 7 + d] = base_vel[e, j, d] * w
+                row[at + 9] = sig_ee[e, j] * w
+                row[at + 10] = sig_base[e, j] * w
+            row[o_obj + 2] = cy
+            row[o_obj + 3] = sy
+            for d in range(3):
+                row[o_obj + 4 + d] = obj_vel[e, d]
+            g = grasp_force[e, i]
+            row[o_gr + 2] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            row[o_gr + 3] = 1.0 if intact[e] else 0.0

@@ -102,11 +102,11 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
         gap = centers[:, :, None] - centers[:, None, :]
         near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (2.0 * r_fp) ** 2
         near[:, np.arange(n), np.arange(n)] = False
-        if near.any():
-            bb = rects_overlap(
-                centers[:, :, None], half, phi[:, :, None], centers[:, None, :], half, phi[:, None]
-            )
-            base_base = (bb & near).any(axis=2)
+        if near.any():  # the exact test only on the pairs whose bounding circles meet
+            e, i, j = np.nonzero(near)
+            bb = rects_overlap(centers[e, i], half, phi[e, i], centers[e, j], half, phi[e, j])
+            base_base = np.zeros((R, n), dtype=bool)
+            base_base[e[bb], i[bb]] = True
     ob = w.obstacles
     if ob.K == 0:
         return _contacts(zeros, base_base, zeros, np.zeros(R, dtype=bool))
@@ -116,10 +116,10 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     gap = centers[:, :, None] - oc[:, None]
     near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (r_fp + r_obs[:, None]) ** 2  # (R, n, K)
     if near.any():
-        hit = rects_overlap(
-            centers[:, :, None], half, phi[..., None], oc[:, None], oh[:, None], oy[:, None]
-        )
-        base_obstacle = (hit & near).any(axis=2)
+        e, i, j = np.nonzero(near)
+        hit = rects_overlap(centers[e, i], half, phi[e, i], oc[e, j], oh[e, j], oy[e, j])
+        base_obstacle = np.zeros((R, n), dtype=bool)
+        base_obstacle[e[hit], i[hit]] = True
     # arm: joints from the shoulder (X_b) out; the EE disc sits on X_m
     arm_obstacle = zeros
     arm_mask = w._arm_mask[rows]  # (R, k+1, K)
@@ -162,8 +162,9 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     )
     object_obstacle = np.zeros(R, dtype=bool)
     if near.any():
-        hit = rects_overlap(oc_obj[:, None], bh[:, None], obj_pose[:, 2:3], oc, oh, oy)
-        object_obstacle = np.any(hit & mask, axis=1)
+        e, j = np.nonzero(near)
+        hit = rects_overlap(oc_obj[e], bh[e], obj_pose[e, 2], oc[e, j], oh[e, j], oy[e, j])
+        object_obstacle[e[hit]] = True
     return _contacts(base_obstacle, base_base, arm_obstacle, object_obstacle)
 
 
