@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policies.learned import OBS_TRANSFORMS
+
 __all__ = ["build_parser", "main", "train"]
 
 ALGOS = ("ppo", "sac")
@@ -223,17 +225,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learning-starts", type=int, default=100, help="SAC warm-up steps")
     p.add_argument(
         "--obs-transform",
-        choices=("none", "relative", "tracking"),
+        choices=OBS_TRANSFORMS,
         default="none",
         help="relative: zero the features that grow along the path (absolute positions, own "
         "path parameters, time left; neighbours' path parameters made relative), see "
         "policies.learned.transform_observation; tracking: only own velocities and the "
-        "references relative to the own positions",
+        "references relative to the own positions; tracking_scaled: the same divided by fixed "
+        "physical scales (use with --no-norm-obs)",
     )
     p.add_argument(
         "--normalize",
         action="store_true",
         help="VecNormalize observations and rewards (observation stats saved with the model)",
+    )
+    p.add_argument(
+        "--no-norm-obs",
+        action="store_true",
+        help="with --normalize: normalise rewards only, not observations",
     )
     p.add_argument(
         "--no-norm-reward",
@@ -450,7 +458,8 @@ def train(argv: list[str] | None = None) -> Path:
         venv = VecTransformObservation(venv, layout, args.obs_transform)
     if args.normalize:
         venv = VecNormalize(
-            venv, norm_obs=True, norm_reward=not args.no_norm_reward, gamma=args.gamma
+            venv, norm_obs=not args.no_norm_obs, norm_reward=not args.no_norm_reward,
+            gamma=args.gamma,
         )
     model = _make_model(args, venv)  # seeds SB3, torch, the action space and the envs
     command = "python -m baselines.train " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -478,7 +487,7 @@ def train(argv: list[str] | None = None) -> Path:
 
     model_path = args.out / "model.zip"
     model.save(model_path)
-    if args.normalize:
+    if args.normalize and not args.no_norm_obs:
         save_obs_norm(model_path, venv)
     budget = {"agent_steps": int(model.num_timesteps),
               "team_steps": int(model.num_timesteps * n_teams // venv.num_envs),

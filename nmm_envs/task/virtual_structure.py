@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .baseline import Baseline, BaselineState, _as_sigma
+from .node_kernel import node_formulas
 
 __all__ = [
     "FormationTransform",
@@ -79,11 +80,10 @@ def as_scale_matrix(y) -> np.ndarray:
     return y[..., None, None] * np.eye(2)
 
 
-def _perp(v: np.ndarray) -> np.ndarray:
-    out = np.empty_like(v)
-    out[..., 0] = -v[..., 1]
-    out[..., 1] = v[..., 0]
-    return out
+def _drop_last(x) -> np.ndarray:
+    """A rate with its trailing axis of length 1 dropped (scalars pass)."""
+    x = np.asarray(x, dtype=float)
+    return x[..., 0] if x.ndim else x
 
 
 def _check_T(T: float) -> float:
@@ -171,34 +171,19 @@ def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_r
     at once (the env does, every step) use this to skip the repeated evaluation and validation.
     """
     l = offsets
-    c, sn = np.cos(b.phi), np.sin(b.phi)  # (..., n)
 
-    def rotated(scale_like):
-        # R(phi) Y l, written out: Y l per node, then the rotation (no 2x2 matrix products)
+    def scaled(scale_like):
+        # Y l per node (before the rotation)
         if np.ndim(scale_like) == 0 or uniform:  # uniform scale: the common case, kept cheap
-            yx, yy = scale_like * l[..., 0], scale_like * l[..., 1]
-        else:
-            y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
-            yx = y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1]
-            yy = y[..., 1, 0] * l[:, 0] + y[..., 1, 1] * l[:, 1]
-        out = np.empty(np.broadcast_shapes(c.shape, np.shape(yx)) + (2,))
-        out[..., 0] = c * yx - sn * yy
-        out[..., 1] = sn * yx + c * yy
-        return out  # (..., n, 2)
+            return np.asarray(scale_like, dtype=float)[..., None] * l
+        y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
+        return np.stack([y[..., 0, 0] * l[:, 0] + y[..., 0, 1] * l[:, 1],
+                         y[..., 1, 0] * l[:, 0] + y[..., 1, 1] * l[:, 1]], axis=-1)
 
-    q = rotated(scale)
-    moving = np.any(scale_rate)
-    qd = rotated(scale_rate) if moving else 0.0
-    qdd = rotated(scale_accel) if np.any(scale_accel) else 0.0
-
-    p1, p2 = b.dphi[..., None], b.ddphi[..., None]
-    pq = _perp(q)
-    dgds = b.d1 + p1 * pq
-    vel = dgds * sd + qd
-    acc = (b.d2 + p2 * pq - p1**2 * q) * sd**2 + dgds * sdd + qdd
-    if moving:
-        acc = acc + 2.0 * p1 * sd * _perp(qd)
-    return ReferenceState(b.sigma, b.pos + q, vel, acc, dgds, b.phi)
+    pos, vel, acc, dgds = node_formulas(
+        b.phi, b.dphi, b.ddphi, b.pos, b.d1, b.d2, scaled(scale), scaled(scale_rate),
+        scaled(scale_accel), _drop_last(sd), _drop_last(sdd))
+    return ReferenceState(b.sigma, pos, vel, acc, dgds, b.phi)
 
 
 @dataclass(frozen=True, eq=False)
