@@ -41,6 +41,7 @@ from .learned_format import is_data_checkpoint, load_data_policy
 __all__ = [
     "OBS_TRANSFORMS",
     "TRACKING_FIELDS",
+    "TRACKING_SCALES",
     "LearnedPolicy",
     "UnsafeCheckpointError",
     "to_neighbour_slots",
@@ -50,7 +51,7 @@ __all__ = [
     "transform_observation",
 ]
 
-OBS_TRANSFORMS = ("none", "relative", "tracking")
+OBS_TRANSFORMS = ("none", "relative", "tracking", "tracking_scaled")
 
 TRACKING_FIELDS = (
     "ee_vel",
@@ -63,6 +64,16 @@ TRACKING_FIELDS = (
     "base_ref_acc",
 )
 """The fields the ``"tracking"`` transform keeps (the rest is zeroed)."""
+
+TRACKING_SCALES = {
+    "ee_vel": 0.5, "base_vel": 0.5,
+    "ee_ref_pos": 0.1, "base_ref_pos": 0.1,
+    "ee_ref_vel": 0.5, "base_ref_vel": 0.5,
+    "ee_ref_acc": 0.5, "base_ref_acc": 0.5,
+}
+"""Fixed physical scale of each :data:`TRACKING_FIELDS` field for ``"tracking_scaled"``
+(m for positions, m/s for velocities, m/s^2 for accelerations): the feature is the field
+divided by it, so a 1 cm error reads 0.1 and a 0.5 m/s^2 reference acceleration 1."""
 
 _INSTALL_HINT = 'learned policies need stable-baselines3: pip install "nmm_envs[rl]"'
 
@@ -91,13 +102,20 @@ def transform_observation(obs: np.ndarray, layout, kind: str = "none") -> np.nda
     rest differs between the start of an episode and its later phases (turns, the formation's
     transform near obstacles, the stop at the end) and between the ideal and PyBullet
     backends, and a policy trained on short episodes extrapolates badly on it.
+
+    ``"tracking_scaled"`` is ``"tracking"`` with every kept field divided by a fixed physical
+    scale (:data:`TRACKING_SCALES`), meant to be trained *without* running observation
+    statistics: running statistics fitted on mostly straight paths give a turn's reference
+    acceleration 10-30 standard deviations, which VecNormalize clips, so the feedforward a
+    turn needs was lost (measured on the first shipped checkpoint).
     """
     if kind == "none":
         return obs
-    if kind == "tracking":
+    if kind in ("tracking", "tracking_scaled"):
         out = np.zeros_like(obs, dtype=np.float32)
         for name in TRACKING_FIELDS:
-            out[..., layout.slices[name]] = obs[..., layout.slices[name]]
+            scale = TRACKING_SCALES[name] if kind == "tracking_scaled" else 1.0
+            out[..., layout.slices[name]] = obs[..., layout.slices[name]] / scale
         return out
     if kind != "relative":
         raise ValueError(f"unknown observation transform {kind!r}; choose one of {OBS_TRANSFORMS}")
