@@ -83,6 +83,7 @@ from .dynamics import NominalModel
 from .geometry2d import base_footprint
 from .heading import heading_step
 from .ideal_contacts import PaddedObstacles, batch_contacts
+from .reach import reach_flags
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d, transform_points
 from .state import TeamState
 from .world import World, place_team
@@ -254,18 +255,15 @@ class BatchIdealWorld:
         x_m, v_m, x_b, v_b = self._ee_pos, self._ee_vel, self._base_pos, self._base_vel
         # reach check at the sub-step samples (both outputs are quadratic in time)
         s = np.arange(1, S + 1) * (T / S)
-        rel = (x_m - x_b)[None] + (v_m - v_b)[None] * s[:, None, None, None]
-        rel += (u_t - u_n)[None] * (s * s / 2.0)[:, None, None, None]  # (S, B, n, 2)
         dist_model = self.config.disturbance
         t0 = self.time
-        live = None
+        live = dist_pos = None
         if dist_model is not None:
             live = (t0 + T > dist_model.t_start) & (t0 < dist_model.t_end)
             if live.any():
-                rel += dist_model.integrals(t0[None, :], s[:, None])[1][:, :, None, :]
-        d2 = rel[..., 0] ** 2 + rel[..., 1] ** 2  # (S, B, n)
-        self._reach_flag = np.any((d2 < self._reach_sq[0]) | (d2 > self._reach_sq[1]), axis=0)
-        self.out_of_reach = np.any(d2 > self._max_reach**2, axis=0)
+                dist_pos = dist_model.integrals(t0[None, :], s[:, None])[1]  # (S, B, 2)
+        self._reach_flag, self.out_of_reach = reach_flags(
+            x_m - x_b, v_m - v_b, u_t - u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
         B, n = self.num_envs, self.n_robots
         phi = heading_step(self._heading.ravel(), v_b.reshape(-1, 2), u_n.reshape(-1, 2), T,
