@@ -174,7 +174,7 @@ class MixtureVecEnv(VecEnv):
 
 
 def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None, stagger: bool = False,
-                         **env_kwargs) -> MixtureVecEnv:
+                         actuators=None, **env_kwargs) -> MixtureVecEnv:
     """A :class:`MixtureVecEnv` of batched envs from a mixture spec (see :func:`parse_mixture`).
 
     Parameters
@@ -187,6 +187,8 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None, stagger
         Training reward (see :class:`~baselines.sb3_env.BatchAgentVecEnv`).
     stagger : bool
         Desynchronise the envs' episodes (see :class:`~baselines.sb3_env.BatchAgentVecEnv`).
+    actuators : ActuatorRandomisation, optional
+        Training-time actuator randomisation (:mod:`baselines.actuators`).
     **env_kwargs
         Passed to every :class:`~nmm_envs.envs.vector.BatchTransportEnv` (``backend``,
         ``max_cycles``, ``init_noise``, ``preview_horizon``, ``obstacle_slots``, ...).
@@ -199,7 +201,7 @@ def make_mixture_vec_env(spec, neighbour_slots: int = 4, reward_fn=None, stagger
         BatchAgentVecEnv(
             BatchTransportEnv(num_envs=b, neighbour_slots=neighbour_slots,
                               **component_kwargs(name), **env_kwargs),
-            reward_fn=reward_fn, stagger=stagger,
+            reward_fn=reward_fn, stagger=stagger, actuators=actuators,
         )
         for name, b in items
     ]

@@ -292,9 +292,12 @@ class BatchAgentVecEnv(VecEnv):
         a PPO rollout holds one phase of the episode only (all starts, then all mid-path, ...)
         and training chases the phase. Uses the batch's core (``env.core.reset_envs``), the
         same call the env's own auto-reset makes.
+    actuators : ActuatorRandomisation, optional
+        Training-time actuator randomisation (:mod:`baselines.actuators`): the commands
+        applied are the policy's through a per-episode random gain, team coupling and lag.
     """
 
-    def __init__(self, env, reward_fn=None, stagger: bool = False):
+    def __init__(self, env, reward_fn=None, stagger: bool = False, actuators=None):
         self.env = env
         self.reward_fn = reward_fn
         self.stagger = bool(stagger)
@@ -308,6 +311,8 @@ class BatchAgentVecEnv(VecEnv):
         self._lengths = np.zeros(B, dtype=np.int64)
         self._t0 = time.perf_counter()
         self._actions = None
+        self.actuators = actuators
+        self._actuator_model = None
         super().__init__(B * self.n_agents, env.single_observation_space, env.single_action_space)
 
     @property
@@ -328,6 +333,11 @@ class BatchAgentVecEnv(VecEnv):
         self._returns[:] = 0.0
         self._lengths[:] = 0
         self._t0 = time.perf_counter()
+        if self.actuators is not None:
+            from baselines.actuators import ActuatorModel
+
+            self._actuator_model = ActuatorModel(self.actuators, self.env.num_envs,
+                                                 self.n_agents, self._rng)
         return obs.reshape(self.num_envs, -1)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -338,7 +348,10 @@ class BatchAgentVecEnv(VecEnv):
     def step_wait(self):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async()")
-        obs, rew, term, trunc, info = self.env.step(self._actions)
+        applied = self._actions
+        if self._actuator_model is not None:
+            applied = self._actuator_model.apply(applied)
+        obs, rew, term, trunc, info = self.env.step(applied)
         if self.reward_fn is not None:
             rew = self.reward_fn(rew, info)
         self._actions = None
@@ -352,6 +365,8 @@ class BatchAgentVecEnv(VecEnv):
         if self.stagger and self._cut.any():
             obs, cut = self._cut_first_episodes(obs, done, infos)
         dones = np.repeat(done | cut, n)
+        if self._actuator_model is not None and (done | cut).any():
+            self._actuator_model.redraw(np.nonzero(done | cut)[0])
         if done.any():
             final = info["final_obs"]
             summary = info["episode_summary"]

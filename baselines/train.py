@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines.actuators import ACTUATOR_PRESETS
 from policies.learned import OBS_TRANSFORMS
 
 __all__ = ["build_parser", "main", "train"]
@@ -187,6 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="batched env: cut every env's first episode at a random step so that episodes "
         "are desynchronised (otherwise each rollout holds one phase of the episode)",
+    )
+    p.add_argument(
+        "--actuators",
+        choices=tuple(ACTUATOR_PRESETS),
+        default="none",
+        help="batched env: training-time actuator randomisation (per-episode command gain, "
+        "team coupling of the EE commands and lag; baselines.actuators). 'robust': gain "
+        "0.7-1.3, coupling 0-0.5, lag 0.5-1",
     )
     p.add_argument(
         "--eval-every",
@@ -334,7 +343,8 @@ def _make_venv(args):
             spec, neighbour_slots=args.neighbour_slots or 4, backend=args.backend,
             max_cycles=args.max_cycles, init_noise=args.init_noise,
             preview_horizon=args.preview_horizon, obstacle_slots=args.obstacle_slots,
-            reward_fn=reward_fn, stagger=args.stagger, **extra,
+            reward_fn=reward_fn, stagger=args.stagger,
+            actuators=ACTUATOR_PRESETS[args.actuators], **extra,
         )
         return venv, venv.parts[0].observation_layout, f"mixture({spec})"
     kwargs = env_kwargs(
@@ -350,6 +360,7 @@ def _make_venv(args):
     if args.mode == "shared":
         venv = make_shared_vec_env(args.n_envs, **kwargs)
         venv.reward_fn, venv.stagger = reward_fn, args.stagger
+        venv.actuators = ACTUATOR_PRESETS[args.actuators]
         base = venv.env
     else:
         venv = make_central_vec_env(args.n_envs, **kwargs)

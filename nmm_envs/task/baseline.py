@@ -110,12 +110,14 @@ def baseline_state(s, x0, x1, x2, x3, heading) -> BaselineState:
     ``heading()`` returns phi_r (...,), called once the tangent is known to exist. The one home
     of the tangent-angle derivatives (single baselines and batches of them use it).
     """
-    sq = np.sum(x1 * x1, axis=-1)
+    # two-term sums written out (a reduction over a length-2 axis is slow in numpy)
+    sq = x1[..., 0] * x1[..., 0] + x1[..., 1] * x1[..., 1]
     if np.any(sq <= 1e-24):
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     c12 = _cross(x1, x2)
     dphi = c12 / sq
-    ddphi = _cross(x1, x3) / sq - 2.0 * c12 * np.sum(x1 * x2, axis=-1) / sq**2
+    dot12 = x1[..., 0] * x2[..., 0] + x1[..., 1] * x2[..., 1]
+    ddphi = _cross(x1, x3) / sq - 2.0 * c12 * dot12 / sq**2
     return BaselineState(s, x0, x1, x2, heading(), dphi, ddphi)
 
 
