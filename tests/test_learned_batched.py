@@ -49,6 +49,7 @@ def run(tmp_path_factory):
         "--mixture", "example_a:2,proc2:2,proc5:1", "--max-cycles", "15", "--n-steps", "16",
         "--batch-size", "64", "--n-epochs", "2", "--total-steps", "600", "--normalize",
         "--obs-transform", "relative", "--log-std-init", "-1", "--net-arch", "16,16",
+        "--actuators", "robust",
         "--eval-every", "300", "--eval-episodes", "1", "--eval-max-cycles", "12",
         "--no-progress", "--seed", "3", "--out", str(out),
     ])
@@ -272,17 +273,71 @@ def test_bounded_reward_ranks_tracking_above_standing_still():
     assert totals["pd"] > 2 * totals["zero"]
 
 
-def test_tracking_transform_keeps_only_tracking_fields():
-    from policies.learned import TRACKING_FIELDS, transform_observation
+@pytest.mark.parametrize("kind", ["tracking", "tracking_scaled"])
+def test_tracking_transform_keeps_only_tracking_fields(kind):
+    from policies.learned import TRACKING_FIELDS, TRACKING_SCALES, transform_observation
 
     env = BatchTransportEnv(2, procedural=True, procedural_config=ProceduralConfig(n_robots=3),
                             backend="ideal", neighbour_slots=4)
     obs, _ = env.reset(seed=0)
     layout = env.observation_layout
-    out = layout.unpack(transform_observation(obs, layout, "tracking"))
+    out = layout.unpack(transform_observation(obs, layout, kind))
     raw = layout.unpack(obs)
     for name, value in out.items():
         if name in TRACKING_FIELDS:
-            np.testing.assert_array_equal(value, raw[name])
+            scale = TRACKING_SCALES[name] if kind == "tracking_scaled" else 1.0
+            np.testing.assert_allclose(value, raw[name] / scale, rtol=1e-6)
         else:
             assert not value.any(), name
+
+
+def test_actuator_randomisation_rejects_bad_ranges():
+    from baselines.actuators import ActuatorRandomisation
+
+    for kw, word in ((dict(gain=(0.0, 1.0)), "gain"), (dict(gain=(1.2, 1.0)), "gain"),
+                     (dict(coupling=(-0.1, 0.5)), "coupling"), (dict(lag=(0.0, 1.0)), "lag"),
+                     (dict(lag=(0.5, 1.5)), "lag"), (dict(gain=(1.0, np.nan)), "gain")):
+        with pytest.raises(ValueError, match=word):
+            ActuatorRandomisation(**kw)
+
+
+def test_actuator_model_applies_gain_coupling_and_lag():
+    from baselines.actuators import ActuatorModel, ActuatorRandomisation
+
+    spec = ActuatorRandomisation(gain=(0.8, 0.8), coupling=(0.25, 0.25), lag=(0.5, 0.5))
+    model = ActuatorModel(spec, 2, 3, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    prev = np.zeros((2, 3, 4))
+    for _ in range(3):
+        a = rng.uniform(-1, 1, (2, 3, 4))
+        target = a.copy()
+        target[..., :2] = 0.75 * a[..., :2] + 0.25 * a[..., :2].mean(axis=1, keepdims=True)
+        prev = prev + 0.5 * (0.8 * target - prev)
+        np.testing.assert_allclose(model.apply(a), prev, rtol=0, atol=1e-15)
+    model.redraw([1])  # a new episode of env 1: its memory restarts, env 0 keeps its own
+    assert not model.prev[1].any() and np.array_equal(model.prev[0], prev[0])
+
+
+def test_actuator_randomisation_drives_the_env_with_the_applied_commands():
+    from baselines.actuators import ActuatorModel, ActuatorRandomisation
+    from baselines.sb3_env import BatchAgentVecEnv
+
+    spec = ActuatorRandomisation(gain=(0.6, 1.2), coupling=(0.0, 0.5), lag=(0.4, 1.0))
+    env_kw = dict(num_envs=3, scenario="example_a", backend="ideal", max_cycles=50)
+    venv = BatchAgentVecEnv(BatchTransportEnv(**env_kw), actuators=spec)
+    plain = BatchTransportEnv(**env_kw)
+    venv.seed(5)
+    obs = venv.reset()
+    ref, _ = plain.reset(seed=5)
+    np.testing.assert_array_equal(obs, ref.reshape(9, -1))
+    twin = ActuatorModel(spec, 3, 3, np.random.default_rng(5))  # the same draws
+    np.testing.assert_array_equal(twin.gain, venv._actuator_model.gain)
+    assert len(set(twin.gain.round(6))) == 3  # per-env parameters
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, (9, 4)).astype(np.float32)
+        obs, *_ = venv.step(a)
+        ref, *_ = plain.step(twin.apply(a.reshape(3, 3, 4)))
+        np.testing.assert_array_equal(obs, ref.reshape(9, -1))
+    venv.close()
+    plain.close()
