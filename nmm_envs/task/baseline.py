@@ -50,6 +50,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import quad
 
+from .ramp_kernel import polyline_terms
+
 __all__ = [
     "MAX_TURN_DEG",
     "Baseline",
@@ -278,22 +280,6 @@ def example_a_baseline(sigma_end: float = 100.0) -> FunctionBaseline:
     return FunctionBaseline(pos, d1, d2, d3, sigma_start=0.0, sigma_end=sigma_end)
 
 
-def _ramp(x: np.ndarray, w: np.ndarray):
-    """The window coordinate t and the smoothed ramp g(x) for window widths w (broadcast)."""
-    t = np.clip(x / w + 0.5, 0.0, 1.0)
-    return t, np.where(t >= 1.0, x, w * t**4 * (t * t - 3.0 * t + 2.5))
-
-
-def _ramp_terms(x: np.ndarray, w: np.ndarray):
-    """Smoothed ramp g(x) and derivatives g', g'', g''' for window widths w (broadcast)."""
-    t, g = _ramp(x, w)
-    inside = (t > 0.0) & (t < 1.0)
-    g1 = t**3 * (t * (6.0 * t - 15.0) + 10.0)
-    g2 = np.where(inside, 30.0 * t**2 * (t - 1.0) ** 2 / w, 0.0)
-    g3 = np.where(inside, 60.0 * t * (2.0 * t - 1.0) * (t - 1.0) / w**2, 0.0)
-    return g, g1, g2, g3
-
-
 class PiecewiseLinearBaseline(Baseline):
     """Piecewise linear in sigma through knots, with smoothed corners (see module docstring).
 
@@ -361,14 +347,11 @@ class PiecewiseLinearBaseline(Baseline):
         """Effective (clipped) corner window widths, shape (K - 2,), sigma units."""
         return self._w
 
-    def _terms(self, sigma):
-        s = _as_sigma(sigma)
-        return s, _ramp_terms(s[..., None] - self._s[1:-1], self._w)
-
     def _all(self, sigma):
-        s, (g, g1, g2, g3) = self._terms(sigma)
-        x0 = self._p[0] + (s - self._s[0])[..., None] * self._v[0] + g @ self._dv
-        return x0, self._v[0] + g1 @ self._dv, g2 @ self._dv, g3 @ self._dv
+        s = _as_sigma(sigma)
+        x = polyline_terms(s.reshape(1, -1), self._s[:1], self._p[:1], self._v[:1],
+                           self._s[None, 1:-1], self._w[None], self._dv[None])
+        return tuple(a.reshape(s.shape + (2,)) for a in x)
 
     def position(self, sigma) -> np.ndarray:
         return self._all(sigma)[0]

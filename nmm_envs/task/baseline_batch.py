@@ -2,10 +2,11 @@
 
 A batch of ``ExampleA``/``ExampleB`` envs shares one baseline object and evaluates it directly;
 a procedural batch holds a different polyline per env, stacked into padded arrays (corners
-padded with zero velocity change, which contribute exactly nothing) so that one numpy pass
-evaluates them all. Any other mix falls back to one call per env (documented, slower).
-The formulas are those of :class:`~.baseline.PiecewiseLinearBaseline`; the tangent-angle
-derivatives come from :func:`~.baseline.baseline_state`, their one home.
+padded with zero velocity change, which contribute exactly nothing) so that one compiled
+pass evaluates them all. Any other mix falls back to one call per env (documented, slower).
+The polyline formulas live in :mod:`.ramp_kernel` (the single :class:`~.baseline.
+PiecewiseLinearBaseline` uses the same kernel); the tangent-angle derivatives come from
+:func:`~.baseline.baseline_state`, their one home.
 """
 
 from __future__ import annotations
@@ -16,11 +17,10 @@ from .baseline import (
     Baseline,
     BaselineState,
     PiecewiseLinearBaseline,
-    _ramp,
-    _ramp_terms,
     baseline_state,
     wrap_angle,
 )
+from .ramp_kernel import polyline_terms
 
 __all__ = ["BaselineBatch"]
 
@@ -94,12 +94,12 @@ class BaselineBatch:
         envs = np.arange(len(self._items))[rows]
         if self._mode == "loop":
             return np.stack([self._items[b].position(s[i]) for i, b in enumerate(envs)])
-        lead = (len(envs),) + (1,) * (s.ndim - 1)
-        _, g = _ramp(s[..., None] - self._cs[rows].reshape(lead + (-1,)),
-                     self._w[rows].reshape(lead + (-1,)))
-        dv = self._dv[rows].reshape(lead + self._dv.shape[1:])
-        return self._p0[rows].reshape(lead + (2,)) + (s - self._s0[rows].reshape(lead))[
-            ..., None] * self._v0[rows].reshape(lead + (2,)) + np.einsum("...c,...cd->...d", g, dv)
+        return self._terms(s, rows)[0]
+
+    def _terms(self, s: np.ndarray, rows):
+        """:func:`~.ramp_kernel.polyline_terms` of the stacked polylines of ``rows``."""
+        return polyline_terms(s, self._s0[rows], self._p0[rows], self._v0[rows], self._cs[rows],
+                              self._w[rows], self._dv[rows])
 
     def evaluate(self, sigma: np.ndarray, rows=slice(None)) -> BaselineState:
         """All baseline quantities at ``sigma`` (R, ...): env ``rows[r]``'s at ``sigma[r]``.
@@ -118,17 +118,8 @@ class BaselineBatch:
         if self._mode == "loop":
             parts = [self._items[b].evaluate(s[i]) for i, b in enumerate(envs)]
             return BaselineState(*(np.stack([getattr(p, f) for p in parts]) for f in _FIELDS))
-        lead = (len(envs),) + (1,) * (s.ndim - 1)
-        cs = self._cs[rows].reshape(lead + (-1,))
-        dv = self._dv[rows].reshape(lead + self._dv.shape[1:])
-        v0 = self._v0[rows].reshape(lead + (2,))
-        g, g1, g2, g3 = _ramp_terms(s[..., None] - cs, self._w[rows].reshape(lead + (-1,)))
-        x0 = self._p0[rows].reshape(lead + (2,)) + (s - self._s0[rows].reshape(lead))[..., None] * (
-            v0
-        ) + np.einsum("...c,...cd->...d", g, dv)
-        x1 = v0 + np.einsum("...c,...cd->...d", g1, dv)
-        x2 = np.einsum("...c,...cd->...d", g2, dv)
-        x3 = np.einsum("...c,...cd->...d", g3, dv)
+        x0, x1, x2, x3 = self._terms(s, rows)
+        cs = self._cs[rows].reshape((len(envs),) + (1,) * (s.ndim - 1) + (-1,))
         theta = self._theta[rows]
 
         def heading():
