@@ -23,9 +23,11 @@ too: it needs only node positions of a structure, which it gets through :class:`
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
+import numba
 import numpy as np
 
 __all__ = [
@@ -167,15 +169,21 @@ def signed_distance_to_boxes(points, centres, half_extents, yaw) -> np.ndarray:
     per-env boxes with singleton axes), so one call serves every env. The one home of the
     signed-distance formula of this module's conventions.
     """
-    rel = points[..., None, :] - centres  # (..., K, 2)
-    c, s = np.cos(yaw), np.sin(yaw)
-    lx = c * rel[..., 0] + s * rel[..., 1]  # world -> box frame, R(-yaw)
-    ly = -s * rel[..., 0] + c * rel[..., 1]
-    dx = np.abs(lx) - half_extents[..., 0]
-    dy = np.abs(ly) - half_extents[..., 1]
-    outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
-    inside = np.minimum(np.maximum(dx, dy), 0.0)
-    return outside + inside
+    points = np.asarray(points, dtype=float)
+    centres, half_extents = np.asarray(centres, dtype=float), np.asarray(half_extents, dtype=float)
+    return _box_distance(points[..., None, 0], points[..., None, 1], centres[..., 0],
+                         centres[..., 1], half_extents[..., 0], half_extents[..., 1], yaw)
+
+
+@numba.vectorize(nopython=True)
+def _box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
+    """Signed distance of point (px, py) to the box centred (cx, cy), half sizes (hx, hy),
+    rotated by yaw (a ufunc: compiled on first use, broadcasting like numpy)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rx, ry = px - cx, py - cy
+    dx = abs(c * rx + s * ry) - hx  # world -> box frame, R(-yaw)
+    dy = abs(-s * rx + c * ry) - hy
+    return math.hypot(max(dx, 0.0), max(dy, 0.0)) + min(max(dx, dy), 0.0)
 
 
 def box_signed_distance(
