@@ -6,11 +6,11 @@ Every agent ``i`` runs two local MPCs, one per space (task space: the EE; null s
 look-ahead point). A local problem is built **only from the agent's own observation row** and
 the predictions its graph neighbours sent at the previous control step (Jacobi-style exchange:
 each agent's predicted path-parameter sequences). The policy computes all local problems of all
-agents -- and, with :meth:`DistributedMPC.act_batch`, of all envs of a batch -- as stacked
-array operations in which row ``(env, agent, space)`` reads only its own observation row and
-the messages routed to it along ``scenario.adjacency`` (a product with the adjacency matrix:
-no Python loop over agents or neighbours, cost per agent linear in the team size on any
-graph), and solves them in one batched GPNN call.
+agents -- and, with :meth:`DistributedMPC.act_batch`, of all envs of a batch -- in one compiled
+loop over the rows ``(env, agent, space)`` (:mod:`policies.dmpc_kernels`, numba, compiled on
+the first step) in which a row reads only its own observation row and the messages routed to
+it along ``scenario.adjacency`` (a sum over the agent's adjacency row: cost per agent linear in
+the team size on any graph), and solves them in one batched GPNN call.
 
 Local problem (per agent, per space)
 ------------------------------------
@@ -208,6 +208,17 @@ class DistributedMPC(Policy):
         # slot s of agent i's neighbour block describes robot other[i, s]
         other = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp)
         self._slot_adj = self._adj[np.arange(n)[:, None], other.reshape(n, n - 1)]
+        if layout.neighbour_slots is not None:
+            raise ValueError("DistributedMPC reads one neighbour slot per other robot, in index "
+                             "order: use the layout without neighbour_slots")
+        # offsets in an observation row read by the QP build, per space (dmpc_kernels.build_qps)
+        sl, nb = layout.slices, len(NEIGHBOUR_FIELDS)
+        self._f_sigma = sl["sigma"]
+        self._fields = np.array(
+            [[sl[f"{p}_vel"].start, sl[f"{p}_ref_pos"].start, sl[f"{p}_ref_vel"].start,
+              sl["sigma"].start + s, sl["neighbours"].start + _NB_SIGMA[s], nb]
+             for s, p in enumerate(("ee", "base"))], dtype=np.intp,
+        )
         # static tangent table of the baseline (the scenario is static information)
         lo = min(float(sc.baseline.sigma_start), float(np.min(sc.sigma_ee_init)),
                  float(np.min(sc.sigma_base_init)))
@@ -281,7 +292,7 @@ class DistributedMPC(Policy):
     def act_array(self, obs: np.ndarray) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] from the team's observations (n, obs_size): the B = 1
         case of :meth:`act_batch`."""
-        obs = np.asarray(obs, dtype=np.float64)
+        obs = np.ascontiguousarray(obs, dtype=np.float64)
         n = self.scenario.n_robots
         if obs.shape != (n, self.layout.size):
             raise ValueError(f"obs must have shape ({n}, {self.layout.size}), got {obs.shape}")
@@ -295,7 +306,7 @@ class DistributedMPC(Policy):
         Every local MPC of every env and agent is solved in one GPNN call; messages and warm
         starts are kept per env (:meth:`reset_envs` clears some).
         """
-        obs = np.asarray(obs, dtype=np.float64)
+        obs = np.ascontiguousarray(obs, dtype=np.float64)
         n, size = self.scenario.n_robots, self.layout.size
         if obs.ndim != 3 or obs.shape[1:] != (n, size) or obs.shape[0] < 1:
             raise ValueError(f"obs must have shape (B, {n}, {size}), got {obs.shape}")
@@ -304,6 +315,8 @@ class DistributedMPC(Policy):
         return self._step(obs)
 
     def _step(self, obs: np.ndarray) -> np.ndarray:
+        from .dmpc_kernels import messages  # numba: imported and compiled on the first step
+
         t0 = time.perf_counter()
         E, n = obs.shape[:2]
         d = self.design
@@ -316,10 +329,10 @@ class DistributedMPC(Policy):
             U, info = self._solve_daqp(c, lo, hi, brows)
         t2 = time.perf_counter()
         if self.record_qps:
-            self._records.append((self._terms.B[brows], c, lo.copy(), hi.copy()))
-        U = U.reshape(E, n, 2, d.nu)
+            self._records.append((self._terms.B[brows], c, lo, hi))  # fresh arrays each step
+        U = np.ascontiguousarray(U).reshape(E, n, 2, d.nu)
         # each agent's message: its predicted path parameters sigma(k+1 .. k+M+1 | k)
-        self._sigma_msg = self._s0 + np.einsum("ensmj,ensj->ensm", self._pi, U)
+        self._sigma_msg = messages(self._s0, self._trows, self._terms.pi, U)
         self._has_msg[:] = True
         self._plan = U
         u = U[..., :2].reshape(E, n, 4)
@@ -337,61 +350,24 @@ class DistributedMPC(Policy):
         """The QPs of every (env, agent, space) from the observations and the messages.
 
         Returns ``c`` (K, nu), ``l``, ``h`` (K, mc) and the Hessian rows (K,) of
-        ``K = 2 n E`` problems; keeps ``s0``, ``Pi`` and ``l_free`` for the messages.
+        ``K = 2 n E`` problems; keeps ``s0``, the tangent rows and ``l_free`` for the messages.
+        The per-row work is one compiled loop (:func:`policies.dmpc_kernels.build_qps`).
         """
-        d, M = self.design, self.design.M
-        E, n = obs.shape[:2]
-        o = self.layout.unpack(obs)
-        v = np.stack([o["ee_vel"], o["base_vel"]], axis=2)  # (E, n, 2, 2)
-        rp = np.stack([o["ee_ref_pos"], o["base_ref_pos"]], axis=2)[..., : M + 1, :]
-        rv = np.stack([o["ee_ref_vel"], o["base_ref_vel"]], axis=2)[..., : M + 1, :]
-        sigma = o["sigma"]  # (E, n, 2)
-        l0 = np.concatenate([-rp[..., 0, :], v - rv[..., 0, :]], axis=-1)  # (E, n, 2, 4)
-        ahead = np.concatenate([rp[..., 1:, :], rv[..., 1:, :]], axis=-1)  # (E, n, 2, M, 4)
-        l_free = (v.reshape(-1, 2) @ d.S_xv.T).reshape(E, n, 2, _NX * M)  # one gemm
-        l_free -= ahead.reshape(E, n, 2, _NX * M)  # (E, n, 2, 4M)
+        from .dmpc_kernels import build_qps  # numba: imported and compiled on the first step
 
-        # rounded tangent per space -> z, Pi (cached rows)
-        phi = np.interp(sigma, self._tab_s, self._tab_phi) * (1.0 / self.tangent_tol)
+        # rounded tangent per space -> rows of the cached z, Pi
+        phi = np.interp(obs[..., self._f_sigma], self._tab_s, self._tab_phi)
+        phi *= 1.0 / self.tangent_tol
         trows = self._terms.tangent_rows(np.rint(phi).astype(np.int64))
-        z, pi = self._terms.z[trows], self._terms.pi[trows]
-
-        # path-parameter free response s_0, (E, n, 2, M + 1)
-        zl = np.einsum("ensmk,ensk->ensm", l_free.reshape(E, n, 2, M, _NX), z)
-        s0 = np.empty((E, n, 2, M + 1))
-        s0[..., 0] = 0.0
-        np.cumsum(zl, axis=-1, out=s0[..., 1:])
-        s0 += (sigma + (z * l0).sum(axis=-1))[..., None] + self.v_s * d.steps
-
-        # the neighbours' predicted sigma(k+1 .. k+M), summed over each agent's neighbours:
-        # their values now from the agent's own neighbour slots, their shapes from the messages
-        now = o["neighbours"][..., _NB_SIGMA]  # (E, n, n - 1, 2)
-        now_sum = np.einsum("is,eisk->eik", self._slot_adj, now)[..., None]  # (E, n, 2, 1)
-        deg = self._deg[None, :, None, None]
-        pred = now_sum + deg * (self.v_s * d.steps[:M])  # no message: advance at v_s
-        if self._has_msg.any():
-            msg = self._sigma_msg
-            via = np.einsum("ij,ejkm->eikm", self._adj, msg[..., 1:] - msg[..., :1]) + now_sum
-            pred = np.where(self._has_msg[:, None, None, None], via, pred)
-        gap = deg * s0[..., :M] - pred  # (E, n, 2, M)
-        c = np.einsum("ensmj,ensm->ensj", pi[..., :M, :], gap)
-        c *= 2.0 * self.W
-        for s in (0, 1):  # one gemm per space: c += 2 S_u' Qbar l_free
-            c[:, :, s] += (l_free[:, :, s].reshape(E * n, -1) @ d.SuQ2[s].T).reshape(E, n, -1)
-        if d.has_state_bounds:
-            lo = np.empty((E, n, 2, d.mc))
-            hi = np.empty((E, n, 2, d.mc))
-            lo[..., : d.nu] = d.lower[: d.nu]
-            hi[..., : d.nu] = d.upper[: d.nu]
-            np.subtract(d.lower[d.nu :], l_free, out=lo[..., d.nu :])
-            np.subtract(d.upper[d.nu :], l_free, out=hi[..., d.nu :])
-        else:
-            lo = np.broadcast_to(d.lower, (E, n, 2, d.mc))
-            hi = np.broadcast_to(d.upper, (E, n, 2, d.mc))
-        self._s0, self._pi, self._l_free = s0, pi, l_free
-        brows = self._terms.hessian_rows(trows, self._deg).reshape(-1)
-        K = 2 * n * E
-        return c.reshape(K, d.nu), lo.reshape(K, d.mc), hi.reshape(K, d.mc), brows
+        d, t = self.design, self._terms
+        l_free, s0, c, lo, hi = build_qps(
+            obs, self._fields, trows, t.z, t.pi, self._sigma_msg, self._has_msg, self._adj,
+            self._slot_adj, self._deg, d.S_xv, d.SuQ2, d.lower, d.upper, d.steps, self.v_s,
+            self.W,
+        )
+        self._s0, self._trows, self._l_free = s0, trows, l_free
+        brows = t.hessian_rows(trows, self._deg).reshape(-1)
+        return c, lo, hi, brows
 
     # -- solving ---------------------------------------------------------------------------------
     def _fallback(self, B, c):
@@ -421,7 +397,7 @@ class DistributedMPC(Policy):
             U[infeas] = self._fallback(self._terms.B[brows[infeas]], c[infeas])
             y = y.copy()
             y[infeas] = 0.0
-        self._y = np.array(y).reshape(self._batch, -1, mc)
+        self._y = y.reshape(self._batch, -1, mc)  # the solver's fresh array
         self._has_y[:] = True
         info = {
             "solver": "gpnn",
