@@ -136,11 +136,14 @@ Performance notes
 -----------------
 A solve first evaluates the exact residual at the start point for the whole batch with the
 rank-``nu`` factors of ``Q`` (``Q y + q = Ws z``, ``z = Ws' y - L^-1 c``, ``u = L^-T z``, with
-``Ws = D A L^-T``), which costs ``O(mc nu)`` per problem instead of ``O(mc^2)``; problems that
+``Ws = D A L^-T``), which costs ``O(mc nu)`` per problem instead of ``O(mc^2)``, in one
+compiled loop (numba; :mod:`policies.gpnn._kernels`, compiled on the first solve); problems that
 already meet the tolerance (a warm start in closed loop, nearly always) are done with 0
-iterations, and only the others are integrated, as a sub-batch. ``solve(..., check=False)``
+iterations, and only the others are integrated, as a sub-batch. A gathered preparation
+(:meth:`PreparedQP.take`) reads the factors of its distinct problems through a row index and
+gathers the integration's matrices for that sub-batch only. ``solve(..., check=False)``
 skips the input validation for trusted callers and returns exactly the checked path's result.
-Everything is numpy: a call costs ~20 microseconds of interpreter overhead whatever the
+The integration is numpy: a call costs ~20 microseconds of interpreter overhead whatever the
 batch size, so the solver pays off for batches (``benchmarks/bench_gpnn.py`` compares it with
 DAQP, quadprog and OSQP). The stacked products are small; threaded BLAS makes them slower and
 erratic on a busy machine, so run with ``OPENBLAS_NUM_THREADS=1`` (the benchmark sets it). With
@@ -165,9 +168,10 @@ Package layout (which part is the paper's network)
   (``h -> inf``) steps, i.e. active-set jumps to the equilibrium of the current affine piece
   ("Discretisation 2"); accepted only when they land on a solution.
 * :mod:`policies.gpnn.prepare` -- problem preparation and validation: the Cholesky factor of
-  ``B``, the row scaling to ``diag(Q) = 1``, ``Q``, ``q``, the factored products of the fast
-  exit, the null-space projector of the certificate, the per-pattern pseudo-inverse cache,
-  and the input checks of :meth:`PreparedQP.solve`.
+  ``B``, the row scaling to ``diag(Q) = 1``, ``Q``, ``q``, the factors of the fast exit, the
+  null-space projector of the certificate, the per-pattern pseudo-inverse cache, and the input
+  checks of :meth:`PreparedQP.solve`; :mod:`policies.gpnn._kernels` its compiled loops (the
+  residual at the start point, the primal).
 * :mod:`policies.gpnn.results` -- :class:`GPNNConfig`, :class:`GPNNResult`,
   :class:`KKTResidual` and :func:`kkt_residual` (an independent check of any answer).
 * :mod:`policies.gpnn.solver` -- :class:`GPNNSolver`.

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-_EINSUM_MIN = 64  # stacked factored products: einsum from this many problems on, else matmul
-
 
 def _cholesky(B: np.ndarray) -> np.ndarray:
     scale = np.max(np.abs(B), axis=(-2, -1), keepdims=True)
@@ -53,50 +51,6 @@ def _take(keep: np.ndarray, *arrays):
 
 def _sumsq(X: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", X, X)
-
-
-def _product(M: np.ndarray) -> tuple:
-    """Row-wise product ``X -> X @ M`` (``M`` (in, out) or stacked (b, in, out)) prepared for
-    :func:`_prod`: a gemm when shared; when stacked the einsum layout whose innermost loop runs
-    over the longer of the two axes (C-contiguous), which is several times faster for the thin
-    ``nu x mc`` factors than matmul or the other layout."""
-    if M.ndim == 2:
-        return np.ascontiguousarray(M), 0
-    if M.shape[-2] >= M.shape[-1]:  # contract along the contiguous last axis
-        return np.ascontiguousarray(np.swapaxes(M, -1, -2)), 1
-    return np.ascontiguousarray(M), 2
-
-
-def _prod(X: np.ndarray, P: tuple) -> np.ndarray:
-    """Row-wise ``X[k] @ M`` (or ``X[k] @ M[k]``) for ``P = _product(M)``; ``X`` may have one
-    row (broadcast)."""
-    M, mode = P
-    if mode == 0:
-        return X @ M
-    if M.shape[0] < _EINSUM_MIN:  # few problems: matmul has less call overhead
-        if mode == 1:
-            return np.matmul(M, X[:, :, None])[:, :, 0]
-        return np.matmul(X[:, None, :], M)[:, 0, :]
-    if mode == 1:
-        return np.einsum("nji,ni->nj", M, X)
-    return np.einsum("ni,nij->nj", X, M)
-
-
-def _take_product(P: tuple, idx: np.ndarray) -> tuple:
-    return P if P[1] == 0 else (P[0][idx], P[1])
-
-
-def _absmax_rows(E: np.ndarray) -> np.ndarray:
-    """``np.abs(E).max(axis=1)`` (0 for no columns); for many rows one column at a time,
-    which is several times faster than numpy's reduction along a short axis (same values)."""
-    n, m = E.shape
-    if n < 256 or m < 2:
-        return np.abs(E).max(axis=1, initial=0.0)
-    A = np.abs(E)
-    out = A[:, 0].copy()
-    for j in range(1, m):
-        np.maximum(out, A[:, j], out=out)
-    return out
 
 
 def _pinv_sym(M: np.ndarray, rcond: float) -> tuple[np.ndarray, np.ndarray | None]:

@@ -1,11 +1,12 @@
 """Problem preparation and validation: :class:`PreparedQP` and the input checks.
 
 :class:`PreparedQP` factorises ``B`` once, scales the constraint rows to ``diag(Q) = 1``, builds
-the dual matrices ``Q = A_s B^-1 A_s'``, the factored products of the fast exit and the
+the dual matrices ``Q = A_s B^-1 A_s'``, the rank-``nu`` factors of the fast exit and the
 projector on ``null(A_s')`` (infeasibility certificates), and caches the pseudo-inverses of the
 clamping patterns met by the active-set steps. :meth:`PreparedQP.solve` validates ``c, l, h``
-and a warm start, evaluates the exact residual at the start point for the whole batch and hands
-the problems that are not yet solved to :func:`~policies.gpnn.integrate.integrate`.
+and a warm start, evaluates the exact residual at the start point for the whole batch (one
+compiled loop, :mod:`policies.gpnn._kernels`) and hands the problems that are not yet solved
+to :func:`~policies.gpnn.integrate.integrate`.
 """
 
 from __future__ import annotations
@@ -14,16 +15,7 @@ import math
 
 import numpy as np
 
-from ._linalg import (
-    _absmax_rows,
-    _cholesky,
-    _pinv_sym,
-    _prod,
-    _product,
-    _rowmat,
-    _sumsq,
-    _take_product,
-)
+from ._linalg import _cholesky, _pinv_sym, _rowmat
 from .integrate import integrate
 from .results import _STATUS_NAMES, SOLVED, GPNNConfig, GPNNResult
 
@@ -122,7 +114,6 @@ class PreparedQP:
         Ws = d[..., :, None] * W  # scaled A L^-T
         Q = Ws @ np.swapaxes(Ws, -1, -2)
         Q = 0.5 * (Q + np.swapaxes(Q, -1, -2))
-        Binv = np.swapaxes(Linv, -1, -2) @ Linv
         G = Ws @ Linv  # D A B^-1, (.., mc, nu)
 
         self._d = d  # row scaling: A_s = diag(d) A
@@ -136,26 +127,32 @@ class PreparedQP:
         rank = sv > 1e-12 * np.max(sv, axis=-1, keepdims=True, initial=1e-300)
         Ur = U * rank[..., None, :]
         self._Z = np.eye(self.mc) - Ur @ np.swapaxes(Ur, -1, -2)
-        self._G = G
         self._mGT = -np.swapaxes(G, -1, -2)  # q = c @ _mGT
-        self._Binv = Binv
         self._cache: dict[bytes, tuple] = {}
-        # factored products of the fast exit (rank-nu form of Q = Ws Ws'): with
-        # z = Ws' y - L^-1 c (nu per problem), Q y + q = Ws z and u = L^-T z
         self._stacked = Q.ndim == 3
-        self._P_yz = _product(Ws)  # y -> Ws' y
-        self._P_cz = _product(np.swapaxes(Linv, -1, -2))  # c -> L^-1 c
-        self._P_zf = _product(np.swapaxes(Ws, -1, -2))  # z -> Ws z
-        self._P_zu = _product(Linv)  # z -> L^-T z
+        # the rank-nu factors of Q = Ws Ws' read by the compiled start and primal (_kernels),
+        # one leading row when shared: d, 1/d, Ws, L^-1
+        mc = self.mc
+        self._factors = (
+            np.ascontiguousarray(d.reshape(-1, mc)),
+            np.ascontiguousarray(self._dinv.reshape(-1, mc)),
+            np.ascontiguousarray(Ws.reshape(-1, mc, nu)),
+            np.ascontiguousarray(Linv.reshape(-1, nu, nu)),
+        )
+        self._no_dual = np.zeros((1, mc))
+        # a gathered preparation (take) keeps these arrays and the rows of its problems
+        self._rows: np.ndarray | None = None
         self._tol2 = config.tol * config.tol
 
     # ----------------------------------------------------------------------------------------
     def take(self, index) -> PreparedQP:
-        """The prepared problems ``index`` of a stacked preparation, gathered (no refactorisation).
+        """The prepared problems ``index`` of a stacked preparation (no refactorisation, no copy).
 
         For callers whose batch holds a few distinct ``B`` matrices many times (e.g. the MPC of
         many envs): prepare the distinct ones once, stacked, then ``take`` the problems' rows.
-        The result equals ``prepare(B[index], A)`` (every per-problem array is gathered).
+        The result equals ``prepare(B[index], A)``; it shares this preparation's arrays and
+        keeps the rows ``index`` (the problems of a sub-batch that must be integrated are
+        gathered then, only they).
 
         Parameters
         ----------
@@ -176,13 +173,10 @@ class PreparedQP:
             raise ValueError(f"index must lie in [0, {self.batch}), got [{idx.min()}, {idx.max()}]")
         new = object.__new__(PreparedQP)
         new.__dict__.update(self.__dict__)
-        for name in ("_d", "_dinv", "_Q", "_QQ2", "_W", "_Z", "_G", "_mGT", "_Binv"):
-            arr = getattr(self, name)
-            setattr(new, name, None if arr is None else arr[idx])
+        idx = idx.astype(np.intp, copy=False)
+        new._rows = idx if self._rows is None else self._rows[idx]
         zero = None if self._zero_row is None else self._zero_row[idx]
         new._zero_row = zero if zero is not None and zero.any() else None
-        for name in ("_P_yz", "_P_cz", "_P_zf", "_P_zu"):
-            setattr(new, name, _take_product(getattr(self, name), idx))
         new._cache = {}
         new.batch = int(idx.size)
         return new
@@ -274,76 +268,61 @@ class PreparedQP:
         """The solve on (trusted) float inputs; ``batch`` None for an unbatched call.
 
         The exact residual at the start point is computed for all problems with the factored
-        products (``Q y + q = Ws z``, ``z = Ws' y - L^-1 c``); the problems that already meet
-        the tolerance are done (0 iterations: in closed-loop MPC nearly all of them) and only
-        the others are integrated, as a sub-batch. Their primal is ``u = L^-T z``.
+        products (``Q y + q = Ws z``, ``z = Ws' y - L^-1 c``; :func:`._kernels.start`); the
+        problems that already meet the tolerance are done (0 iterations: in closed-loop MPC
+        nearly all of them) and only the others are integrated, as a sub-batch. The primal is
+        ``u = L^-T z``.
         """
+        from . import _kernels  # numba: imported and compiled on the first solve
+
         mc = self.mc
         n = 1 if batch is None else batch
-        c2 = c if c.ndim == 2 else c[None]
-        d = self._d
-        ls = l * d
-        hs = h * d
-        if y0 is None:
-            Y = np.zeros((n, mc))
-        else:
-            Y = y0 * self._dinv
-            if Y.ndim == 1 or Y.shape[0] != n:
-                Y = np.repeat(np.reshape(Y, (-1, mc)), n, axis=0)
-
+        c2, l2, h2 = (np.ascontiguousarray(x.reshape(-1, x.shape[-1])) for x in (c, l, h))
+        y2 = self._no_dual if y0 is None else np.ascontiguousarray(np.reshape(y0, (-1, mc)))
+        rows = np.arange(n) if self._rows is None else self._rows
         # (0) exact residual at the start point, for everybody
-        zc = _prod(c2, self._P_cz)  # L^-1 c, (n or 1, nu)
-        z = _prod(Y, self._P_yz)  # Ws' y
-        z -= zc
-        F = _prod(z, self._P_zf)  # Q y + q
-        E = F - Y
-        np.maximum(E, ls, out=E)
-        np.minimum(E, hs, out=E)
-        np.subtract(F, E, out=E)
-        res = _absmax_rows(E)
+        # (the zero-row test needs the whole integration: every problem is left then)
+        tol2 = self._tol2 if self._zero_row is None else -1.0
+        Y, u, y, res, todo = _kernels.start(rows, c2, l2, h2, y2, *self._factors, tol2)
         iters = np.zeros(n, dtype=np.int64)
         code = np.zeros(n, dtype=np.int64)
-        if self._zero_row is None:
-            todo = _sumsq(E) > self._tol2
-            sub = np.flatnonzero(todo) if np.logical_or.reduce(todo) else None
-        else:
-            sub = np.arange(n)  # the zero-row test needs the whole integration
+        sub = np.flatnonzero(todo) if np.logical_or.reduce(todo) else None
         if sub is not None:
-            self._integrate_sub(sub, n, c2, ls, hs, Y, z, zc, y0 is not None, res, iters, code)
-
-        u = _prod(z, self._P_zu)  # L^-T z
-        y = Y * d
+            self._integrate_sub(sub, rows, c2, l2, h2, Y, u, y, y0 is not None, res, iters, code)
         status = np.full(n, SOLVED, _STATUS_NAMES.dtype) if sub is None else _STATUS_NAMES[code]
         if batch is None:
             return GPNNResult(u[0], y[0], float(res[0]), int(iters[0]), str(status[0]))
         return GPNNResult(u, y, res, iters, status)
 
-    def _integrate_sub(self, sub, n, c2, ls, hs, Y, z, zc, warm, res, iters, code) -> None:
-        """Integrate the problems ``sub`` (indices into the batch of ``n``); writes their
-        ``Y``, ``z``, ``res``, ``iters`` and ``code`` in place."""
+    def _integrate_sub(self, sub, rows, c2, l2, h2, Y, u, y, warm, res, iters, code) -> None:
+        """Integrate the problems ``sub`` (indices into the batch of ``n``, factor rows
+        ``rows``); writes their ``Y``, ``u``, ``y``, ``res``, ``iters`` and ``code`` in place."""
+        from . import _kernels
+
         mc = self.mc
+        n = Y.shape[0]
+        whole = sub.size == n
+        r = rows[sub]
         mats = (self._Q, self._QQ2, self._W, self._Z)
         mGT = self._mGT
-        whole = sub.size == n
-        if not whole:
-            if self._stacked:
-                mats = tuple(None if M is None else M[sub] for M in mats)
-                mGT = mGT[sub]
-            if c2.shape[0] != 1:
-                c2 = c2[sub]
-        q = _rowmat(c2, mGT)
+        if self._stacked and not (whole and self._rows is None):
+            mats = tuple(None if M is None else M[r] for M in mats)
+            mGT = mGT[r]
+        c_s = c2 if c2.shape[0] == 1 else c2[sub]
+        q = _rowmat(c_s, mGT)
         if q.shape[0] != sub.size:
             q = np.repeat(q, sub.size, axis=0)
-        ls = ls[sub] if ls.ndim == 2 else np.broadcast_to(ls, (sub.size, mc))
-        hs = hs[sub] if hs.ndim == 2 else np.broadcast_to(hs, (sub.size, mc))
+        d = self._d if self._d.ndim == 1 else self._d[r]
+        ls = np.broadcast_to((l2 if l2.shape[0] == 1 else l2[sub]) * d, (sub.size, mc))
+        hs = np.broadcast_to((h2 if h2.shape[0] == 1 else h2[sub]) * d, (sub.size, mc))
         Ys = Y if whole else Y[sub]
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             Ys, res_s, it_s, code_s = integrate(self, mats, q, ls, hs, Ys, warm)
-            P_yz = self._P_yz if whole else _take_product(self._P_yz, sub)
-            zs = _prod(Ys, P_yz)
-            zs -= zc if zc.shape[0] == 1 else zc[sub]
+        Ys = np.ascontiguousarray(Ys)
+        u_s, y_s = _kernels.primal(r, c_s, Ys, self._factors[0], *self._factors[2:])
         Y[sub] = Ys
-        z[sub] = zs
+        u[sub] = u_s
+        y[sub] = y_s
         res[sub] = res_s
         iters[sub] = it_s
         code[sub] = code_s
