@@ -78,6 +78,7 @@ __all__ = [
 
 _NX = 4  # error state [pos x, pos y, vel x, vel y]
 _PREP_CACHE = 8  # gathered batched GPNN problems kept (per tuple of Hessian rows)
+_SPACE = np.arange(2)  # the space axis (task, null) of a (..., 2) array of tangent keys
 
 
 def double_integrator(T: float, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -335,57 +336,70 @@ class TangentTerms:
         self.W, self.tangent_tol, self.n = float(W), float(tangent_tol), int(n_robots)
         self.solver = solver
         M, nu = design.M, design.nu
-        self._t_rows: dict[tuple[int, int], int] = {}
+        # lookup tables, -1 where not built yet: tangent row of (space, key - _k0) and Hessian
+        # row of (tangent row, neighbour count)
+        self._k0 = 0
+        self._t_lut = np.full((2, 0), -1, dtype=np.intp)
+        self._b_lut = np.full((0, self.n + 1), -1, dtype=np.intp)
         self.space = np.zeros(0, dtype=np.intp)
         self.z = np.zeros((0, _NX))
         self.pi = np.zeros((0, M + 1, nu))
-        self._b_rows: dict[tuple[int, int], int] = {}
         self.B = np.zeros((0, nu, nu))
         self._lib = None
         self._gathered: dict[bytes, object] = {}
 
     def tangent_rows(self, keys: np.ndarray) -> np.ndarray:
         """Rows of :attr:`z` / :attr:`pi` for rounded tangent indices ``keys`` (..., 2)."""
-        out = np.empty(keys.shape, dtype=np.intp)
-        for s in (0, 1):
-            uk, inv = np.unique(keys[..., s], return_inverse=True)
-            rows = np.array([self._tangent_row(s, k) for k in uk.tolist()], dtype=np.intp)
-            out[..., s] = rows[inv.reshape(keys.shape[:-1])]
-        return out
+        lo, hi = int(keys.min()), int(keys.max())
+        k0, span = self._k0, self._t_lut.shape[1]
+        if span == 0 or lo < k0 or hi >= k0 + span:  # widen the table
+            start, end = (lo, hi + 1) if span == 0 else (min(lo, k0), max(hi + 1, k0 + span))
+            lut = np.full((2, end - start), -1, dtype=np.intp)
+            lut[:, k0 - start : k0 - start + span] = self._t_lut
+            self._k0, self._t_lut = start, lut
+        col = keys - self._k0
+        rows = self._t_lut[_SPACE, col]
+        if rows.min() < 0:
+            miss = rows < 0
+            pairs = np.stack([np.broadcast_to(_SPACE, keys.shape)[miss], col[miss]], -1)
+            for s, k in np.unique(pairs, axis=0).tolist():
+                self._t_lut[s, k] = self._tangent_row(s, k + self._k0)
+            rows = self._t_lut[_SPACE, col]
+        return rows
 
     def _tangent_row(self, s: int, k: int) -> int:
-        row = self._t_rows.get((s, k))
-        if row is None:
-            phi = k * self.tangent_tol
-            t = np.array([np.cos(phi), np.sin(phi)])
-            z = self.gamma * np.concatenate([self.w_pos * t, self.w_vel * t])
-            pi = path_parameter_matrix(z, self.d.M, self.d.M + 1) @ self.d.S_u
-            row = len(self.space)
-            self.space = np.append(self.space, s)
-            self.z = np.concatenate([self.z, z[None]])
-            self.pi = np.concatenate([self.pi, pi[None]])
-            self._t_rows[s, k] = row
+        phi = k * self.tangent_tol
+        t = np.array([np.cos(phi), np.sin(phi)])
+        z = self.gamma * np.concatenate([self.w_pos * t, self.w_vel * t])
+        pi = path_parameter_matrix(z, self.d.M, self.d.M + 1) @ self.d.S_u
+        row = len(self.space)
+        self.space = np.append(self.space, s)
+        self.z = np.concatenate([self.z, z[None]])
+        self.pi = np.concatenate([self.pi, pi[None]])
+        self._b_lut = np.concatenate([self._b_lut, np.full((1, self.n + 1), -1, np.intp)])
         return row
 
     def hessian_rows(self, trows: np.ndarray, deg: np.ndarray) -> np.ndarray:
         """Rows of :attr:`B` for tangent rows ``trows`` (E, n, 2) and neighbour counts (n,)."""
-        code = trows * (self.n + 1) + deg[None, :, None]
-        uk, inv = np.unique(code, return_inverse=True)
-        rows = np.array([self._hessian_row(*divmod(k, self.n + 1)) for k in uk.tolist()])
-        return rows.astype(np.intp)[inv.reshape(code.shape)]
+        deg = deg[None, :, None]
+        rows = self._b_lut[trows, deg]
+        if rows.min() < 0:
+            miss = rows < 0
+            pairs = np.stack([trows[miss], np.broadcast_to(deg, trows.shape)[miss]], -1)
+            for t, k in np.unique(pairs, axis=0).tolist():
+                self._b_lut[t, k] = self._hessian_row(t, k)
+            rows = self._b_lut[trows, deg]
+        return rows
 
     def _hessian_row(self, trow: int, deg: int) -> int:
-        row = self._b_rows.get((trow, deg))
-        if row is None:
-            d, M = self.d, self.d.M
-            pi = self.pi[trow, :M]
-            piT = np.ascontiguousarray(pi.T)
-            B = d.H0[self.space[trow]] + 2.0 * self.W * deg * (piT @ pi)
-            row = len(self.B)
-            self.B = np.concatenate([self.B, 0.5 * (B + B.T)[None]])
-            self._b_rows[trow, deg] = row
-            self._lib = None
-            self._gathered = {}
+        d, M = self.d, self.d.M
+        pi = self.pi[trow, :M]
+        piT = np.ascontiguousarray(pi.T)
+        B = d.H0[self.space[trow]] + 2.0 * self.W * deg * (piT @ pi)
+        row = len(self.B)
+        self.B = np.concatenate([self.B, 0.5 * (B + B.T)[None]])
+        self._lib = None
+        self._gathered = {}
         return row
 
     def prepared(self, brows: np.ndarray):
