@@ -1,7 +1,7 @@
 """Batched DMPC (``DistributedMPC.act_batch``): equal to B single-env policies, per-env state.
 
 Also the gathered GPNN preparation it relies on (``PreparedQP.take``) and the cache
-fingerprint of the policy covering every module of the GPNN package.
+fingerprint of the policy covering every module of the GPNN package and its compiled kernels.
 """
 
 from __future__ import annotations
@@ -132,4 +132,5 @@ def test_dmpc_fingerprint_covers_the_gpnn_package():
     deps = registry._local_deps(Path(dmpc.__file__).resolve())
     gpnn = Path(dmpc.__file__).resolve().parent / "gpnn"
     modules = {p for p in gpnn.glob("*.py") if p.name != "__init__.py"}
+    modules.add(gpnn.parent / "dmpc_kernels.py")  # imported on the first step
     assert modules <= deps, sorted(p.name for p in modules - deps)
