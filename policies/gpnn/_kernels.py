@@ -20,10 +20,10 @@ __all__ = ["primal", "start"]
 
 
 @numba.njit(nogil=True)
-def _recover(k, r, rl, c, Y, ks, d, W, Linv, z, u, y):
-    """Problem ``k`` with scaled dual ``Y[ks]`` (factor rows ``r`` of ``W``, ``d`` and ``rl`` of
-    ``Linv``): ``z = Ws' Y - L^-1 c_k``, ``u_k = L^-T z`` and the dual ``y_k = D Y``."""
-    mc, nu = W.shape[1], W.shape[2]
+def _recover(k, r, rl, c, Y, ks, d, Wt, Linv, z, u, y):
+    """Problem ``k`` with scaled dual ``Y[ks]`` (factor rows ``r`` of ``Wt``, ``d`` and ``rl``
+    of ``Linv``): ``z = Ws' Y - L^-1 c_k``, ``u_k = L^-T z`` and the dual ``y_k = D Y``."""
+    nu, mc = Wt.shape[1], Wt.shape[2]
     kc = k if c.shape[0] > 1 else 0
     for a in range(nu):
         zc = 0.0
@@ -31,7 +31,7 @@ def _recover(k, r, rl, c, Y, ks, d, W, Linv, z, u, y):
             zc += Linv[rl, a, b] * c[kc, b]
         wy = 0.0
         for i in range(mc):
-            wy += W[r, i, a] * Y[ks, i]
+            wy += Wt[r, a, i] * Y[ks, i]
         z[a] = wy - zc
     for a in range(nu):
         acc = 0.0
@@ -43,7 +43,7 @@ def _recover(k, r, rl, c, Y, ks, d, W, Linv, z, u, y):
 
 
 @numba.njit(nogil=True)
-def start(rows, c, l, h, y0, d, dinv, W, Linv, tol2):
+def start(rows, c, l, h, y0, d, dinv, Wt, Linv, tol2):
     """The start points' primal points, duals and exact projection residuals.
 
     Parameters
@@ -58,8 +58,8 @@ def start(rows, c, l, h, y0, d, dinv, W, Linv, tol2):
         Dual start points, original units (zeros for a cold start).
     d, dinv : ndarray (b or 1, mc)
         Row scaling ``D`` and its inverse.
-    W : ndarray (b or 1, mc, nu)
-        ``Ws = D A L^-T``.
+    Wt : ndarray (b or 1, nu, mc)
+        ``Ws' = L^-1 A' D`` (the rows of ``Ws = D A L^-T`` along the last axis).
     Linv : ndarray (b or 1, nu, nu)
         ``L^-1``.
     tol2 : float
@@ -80,7 +80,7 @@ def start(rows, c, l, h, y0, d, dinv, W, Linv, tol2):
         ``|e(Y)|^2 > tol2``: the problems left to integrate.
     """
     n = rows.shape[0]
-    mc, nu = W.shape[1], W.shape[2]
+    nu, mc = Wt.shape[1], Wt.shape[2]
     Y = np.empty((n, mc))
     u = np.empty((n, nu))
     y = np.empty((n, mc))
@@ -88,25 +88,27 @@ def start(rows, c, l, h, y0, d, dinv, W, Linv, tol2):
     todo = np.empty(n, dtype=np.bool_)
     z = np.empty(nu)
     Yk = np.empty((1, mc))
+    F = np.empty(mc)
     for k in range(n):
-        r = rows[k] if W.shape[0] > 1 else 0
+        r = rows[k] if Wt.shape[0] > 1 else 0
         rl = r if Linv.shape[0] > 1 else 0
         ky = k if y0.shape[0] > 1 else 0
         kl = k if l.shape[0] > 1 else 0
         kh = k if h.shape[0] > 1 else 0
         for i in range(mc):
             Yk[0, i] = y0[ky, i] * dinv[r, i]
-        _recover(k, r, rl, c, Yk, 0, d, W, Linv, z, u, y)
+        _recover(k, r, rl, c, Yk, 0, d, Wt, Linv, z, u, y)
+        # F = Ws z = Q Y + q, then e = F - P(F - Y), in loops along the rows
+        for i in range(mc):
+            F[i] = 0.0
+        for a in range(nu):
+            za = z[a]
+            for i in range(mc):
+                F[i] += Wt[r, a, i] * za
         emax = 0.0
         esq = 0.0
         for i in range(mc):
-            f = 0.0
-            for a in range(nu):
-                f += W[r, i, a] * z[a]
-            t = f - Yk[0, i]
-            lo = l[kl, i] * d[r, i]
-            hi = h[kh, i] * d[r, i]
-            e = f - min(max(t, lo), hi)
+            e = F[i] - min(max(F[i] - Yk[0, i], l[kl, i] * d[r, i]), h[kh, i] * d[r, i])
             emax = max(emax, abs(e))
             esq += e * e
         res[k] = emax
@@ -118,16 +120,16 @@ def start(rows, c, l, h, y0, d, dinv, W, Linv, tol2):
 
 
 @numba.njit(nogil=True)
-def primal(rows, c, Y, d, W, Linv):
+def primal(rows, c, Y, d, Wt, Linv):
     """The primal points ``u`` (n, nu) and original-unit duals ``y`` (n, mc) of scaled duals
-    ``Y`` (n, mc); ``rows``, ``c``, ``d``, ``W``, ``Linv`` as in :func:`start`."""
+    ``Y`` (n, mc); ``rows``, ``c``, ``d``, ``Wt``, ``Linv`` as in :func:`start`."""
     n = rows.shape[0]
-    mc, nu = W.shape[1], W.shape[2]
+    nu, mc = Wt.shape[1], Wt.shape[2]
     u = np.empty((n, nu))
     y = np.empty((n, mc))
     z = np.empty(nu)
     for k in range(n):
-        r = rows[k] if W.shape[0] > 1 else 0
+        r = rows[k] if Wt.shape[0] > 1 else 0
         rl = r if Linv.shape[0] > 1 else 0
-        _recover(k, r, rl, c, Y, k, d, W, Linv, z, u, y)
+        _recover(k, r, rl, c, Y, k, d, Wt, Linv, z, u, y)
     return u, y

@@ -131,12 +131,12 @@ class PreparedQP:
         self._cache: dict[bytes, tuple] = {}
         self._stacked = Q.ndim == 3
         # the rank-nu factors of Q = Ws Ws' read by the compiled start and primal (_kernels),
-        # one leading row when shared: d, 1/d, Ws, L^-1
+        # one leading row when shared: d, 1/d, Ws', L^-1
         mc = self.mc
         self._factors = (
             np.ascontiguousarray(d.reshape(-1, mc)),
             np.ascontiguousarray(self._dinv.reshape(-1, mc)),
-            np.ascontiguousarray(Ws.reshape(-1, mc, nu)),
+            np.ascontiguousarray(np.swapaxes(Ws.reshape(-1, mc, nu), -1, -2)),
             np.ascontiguousarray(Linv.reshape(-1, nu, nu)),
         )
         self._no_dual = np.zeros((1, mc))
