@@ -81,6 +81,7 @@ import numpy as np
 from nmm_envs.envs.observation import NEIGHBOUR_FIELDS
 
 from .base import Policy
+from .gpnn.prepare import _check_finite
 from .gpnn.results import kkt_residual
 from .gpnn.solver import GPNNSolver
 from .mpc_matrices import MPCDesign, TangentTerms, error_bounds, weight
@@ -310,8 +311,7 @@ class DistributedMPC(Policy):
         n, size = self.scenario.n_robots, self.layout.size
         if obs.ndim != 3 or obs.shape[1:] != (n, size) or obs.shape[0] < 1:
             raise ValueError(f"obs must have shape (B, {n}, {size}), got {obs.shape}")
-        if not np.isfinite(obs).all():
-            raise ValueError("obs contains NaN or inf")
+        _check_finite("obs", obs)
         return self._step(obs)
 
     def _step(self, obs: np.ndarray) -> np.ndarray:
@@ -329,7 +329,8 @@ class DistributedMPC(Policy):
             U, info = self._solve_daqp(c, lo, hi, brows)
         t2 = time.perf_counter()
         if self.record_qps:
-            self._records.append((self._terms.B[brows], c, lo, hi))  # fresh arrays each step
+            # fresh arrays each step; Hessian rows keep their index (gathered when read)
+            self._records.append((brows, c, lo, hi))
         U = np.ascontiguousarray(U).reshape(E, n, 2, d.nu)
         # each agent's message: its predicted path parameters sigma(k+1 .. k+M+1 | k)
         self._sigma_msg = messages(self._s0, self._trows, self._terms.pi, U)
@@ -454,10 +455,10 @@ class DistributedMPC(Policy):
         ``benchmarks/bench_gpnn.py --qp-file`` (``--warm-stride 2n``)."""
         if not self._records:
             raise RuntimeError("no QPs recorded: construct with record_qps=True and run it")
-        B, c, lo, hi = (np.concatenate(x) for x in zip(*self._records, strict=True))
+        brows, c, lo, hi = (np.concatenate(x) for x in zip(*self._records, strict=True))
         n = self.scenario.n_robots
         k = np.arange(len(c))
-        return {"B": B, "c": c, "A": self.design.A.copy(), "l": lo, "h": hi,
+        return {"B": self._terms.B[brows], "c": c, "A": self.design.A.copy(), "l": lo, "h": hi,
                 "agent": (k // 2) % n, "space": k % 2}
 
     def clear_records(self) -> None:
