@@ -61,7 +61,7 @@ class ActuatorRandomisation:
 
 ACTUATOR_PRESETS = {
     "none": None,
-    "robust": ActuatorRandomisation(gain=(0.7, 1.3), coupling=(0.0, 0.5), lag=(0.5, 1.0)),
+    "robust": ActuatorRandomisation(gain=(0.7, 1.3), coupling=(0.0, 0.8), lag=(0.5, 1.0)),
 }
 """Named randomisations for ``baselines.train --actuators``."""
 

@@ -195,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         help="batched env: training-time actuator randomisation (per-episode command gain, "
         "team coupling of the EE commands and lag; baselines.actuators). 'robust': gain "
-        "0.7-1.3, coupling 0-0.5, lag 0.5-1",
+        "0.7-1.3, coupling 0-0.8, lag 0.5-1",
     )
     p.add_argument(
         "--eval-every",
