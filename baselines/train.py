@@ -29,9 +29,10 @@ Examples
     # the shipped checkpoint (baselines/checkpoints/ppo_shared_mixture/README.md): one policy
     # for teams of 2..8 on a mixture of batched ideal envs, data-only export in runs/ship
     python -m baselines.train --mixture default --max-cycles 400 --stagger --init-noise 0.1 \\
-        --total-steps 8000000 --n-steps 8 --batch-size 1736 --n-epochs 10 \\
+        --total-steps 3000000 --n-steps 8 --batch-size 1736 --n-epochs 10 \\
         --learning-rate 7e-4 --gamma 0.95 --log-std-init -1.5 --pi-arch 32,32 --normalize \\
-        --obs-transform tracking --train-reward bounded --eval-every 500000 --out runs/ship
+        --no-norm-obs --obs-transform tracking_scaled --actuators robust \\
+        --train-reward bounded --eval-every 500000 --out runs/ship --no-progress --seed 0
 """
 
 from __future__ import annotations
