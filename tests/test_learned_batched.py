@@ -341,3 +341,22 @@ def test_actuator_randomisation_drives_the_env_with_the_applied_commands():
         np.testing.assert_array_equal(obs, ref.reshape(9, -1))
     venv.close()
     plain.close()
+
+
+def test_tracking_scaled_run_without_observation_statistics_reloads(tmp_path):
+    out = tmp_path / "scaled"
+    train([
+        "--mixture", "proc2:2,proc3:1", "--max-cycles", "15", "--n-steps", "16",
+        "--batch-size", "64", "--n-epochs", "1", "--total-steps", "200", "--normalize",
+        "--no-norm-obs", "--obs-transform", "tracking_scaled", "--net-arch", "16,16",
+        "--no-progress", "--seed", "1", "--out", str(out),
+    ])
+    meta = json.loads((out / "policy.json").read_text())
+    assert meta["obs_norm"] is None and meta["obs_transform"] == "tracking_scaled"
+    assert not list(out.glob("*.obs_norm.npz"))  # no statistics saved beside the SB3 zip
+    env = _procedural_env(4)
+    policy = LearnedPolicy.from_env(env, path=out)
+    obs, _ = env.reset(seed=0)
+    act = policy.act(obs)
+    assert set(act) == set(env.agents)
+    env.close()
