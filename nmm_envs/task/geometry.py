@@ -31,6 +31,7 @@ import numba
 import numpy as np
 
 __all__ = [
+    "any_point_near",
     "Boxes",
     "FormationLike",
     "box_signed_distance",
@@ -184,6 +185,49 @@ def _box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
     dx = abs(c * rx + s * ry) - hx  # world -> box frame, R(-yaw)
     dy = abs(-s * rx + c * ry) - hy
     return math.hypot(max(dx, 0.0), max(dy, 0.0)) + min(max(dx, dy), 0.0)
+
+
+def any_point_near(points, centres, limit_sq, valid) -> np.ndarray:
+    """Per env: whether any point lies within the squared distance ``limit_sq`` of a valid
+    centre (a bounding-circle prefilter; compiled loop).
+
+    Parameters
+    ----------
+    points : ndarray (R, ..., 2)
+        Each env's points, m.
+    centres : ndarray (R, K, 2)
+        Each env's (padded) centres, m.
+    limit_sq : ndarray (R, K)
+        Squared distance limits, m^2 (a point at exactly the limit counts as near).
+    valid : ndarray (R, K) of bool
+        Which centres exist.
+
+    Returns
+    -------
+    ndarray (R,) of bool
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(len(points), -1, 2)
+    out = np.zeros(len(pts), dtype=np.bool_)
+    _any_near(pts, np.ascontiguousarray(centres, np.float64),
+              np.ascontiguousarray(limit_sq, np.float64), np.ascontiguousarray(valid, np.bool_),
+              out)
+    return out
+
+
+@numba.njit(nogil=True)
+def _any_near(pts, centres, limit, valid, out):  # pragma: no cover - compiled
+    for r in range(pts.shape[0]):
+        for k in range(centres.shape[1]):
+            if not valid[r, k]:
+                continue
+            cx, cy, lim = centres[r, k, 0], centres[r, k, 1], limit[r, k]
+            for j in range(pts.shape[1]):
+                dx, dy = pts[r, j, 0] - cx, pts[r, j, 1] - cy
+                if dx * dx + dy * dy <= lim:
+                    out[r] = True
+                    break
+            if out[r]:
+                break
 
 
 def box_signed_distance(

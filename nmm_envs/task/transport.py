@@ -48,7 +48,7 @@ from ..sim.ideal_contacts import PaddedObstacles
 from ..sim.rigid_fit import transform_points
 from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
-from .geometry import signed_distance_to_boxes
+from .geometry import any_point_near, signed_distance_to_boxes
 from .outcome import (
     _SUMS,
     FAILURES,
@@ -301,11 +301,8 @@ class TransportTask:
         a = self._tr_a[rows]
         reach = a * self._base_radius[rows] + self._range[rows]  # (R,)
         path = np.concatenate([b.pos[:, 1], self.baselines.position(sig_ext, rows)], axis=1)
-        gap = path[:, :, :, None, :] - centre[:, None, None]  # (R, rows, n, K, 2)
         limit = (reach[:, None] + ob.radius[rows]) ** 2  # (R, K)
-        maybe = (np.einsum("...d,...d->...", gap, gap) <= limit[:, None, None]) & valid[
-            :, None, None]
-        cand = np.nonzero(maybe.any(axis=(1, 2, 3)))[0]
+        cand = np.nonzero(any_point_near(path, centre, limit, valid))[0]
         near = np.zeros((R, H + 1), dtype=bool)
         if not len(cand):
             return near
