@@ -47,7 +47,7 @@ import numpy as np
 
 from ..sim.batch_state import BatchState
 from ..sim.ideal_contacts import PaddedObstacles
-from ..task.geometry import signed_distance_to_boxes
+from ..task.geometry import box_distance
 from ..task.transport import References
 
 __all__ = ["ObservationLayout", "NEIGHBOUR_FIELDS"]
@@ -165,8 +165,9 @@ class ObservationLayout:
               f64(s.object_pose), f64(s.object_vel), f64(s.internal_force),
               f64(s.grasp_force), f64(s.grasp_intact, dtype=np.bool_))
         if self.K and obstacles.valid.any():
-            out[:, :, self.slices["obstacles"]] = _nearest_obstacles(
-                s.base_pos, obstacles, self.K).reshape(B, n, -1)
+            _obstacle_slots(out, self.slices["obstacles"].start, self.K, f64(s.base_pos),
+                            f64(obstacles.centre), f64(obstacles.half), f64(obstacles.yaw),
+                            f64(obstacles.valid, dtype=np.bool_))
         return out
 
     def _neighbours(self, s: BatchState, adjacency: np.ndarray):
@@ -190,31 +191,40 @@ class ObservationLayout:
         return idx, mask.astype(np.float64)
 
 
-def _nearest_obstacles(points: np.ndarray, ob: PaddedObstacles, k: int) -> np.ndarray:
-    """(B, n, k, 4): mask, closest point minus the point (2), signed distance; nearest first."""
-    c_, h_, y_ = ob.centre[:, None], ob.half[:, None], ob.yaw[:, None]  # (B, 1, K, ...)
-    dist = signed_distance_to_boxes(points, c_, h_, y_)  # (B, n, K)
-    dist = np.where(ob.valid[:, None], dist, np.inf)
-    local = points[:, :, None, :] - c_
-    c, s_ = np.cos(y_), np.sin(y_)
-    lx = c * local[..., 0] + s_ * local[..., 1]
-    ly = -s_ * local[..., 0] + c * local[..., 1]
-    qx = np.clip(lx, -h_[..., 0], h_[..., 0])
-    qy = np.clip(ly, -h_[..., 1], h_[..., 1])
-    closest = c_ + np.stack([c * qx - s_ * qy, s_ * qx + c * qy], axis=-1)  # (B, n, K, 2)
-    order = np.argsort(dist, axis=2, kind="stable")[..., :k]
-    m = order.shape[2]
-    d = np.take_along_axis(dist, order, axis=2)
-    live = np.isfinite(d)
-    out = np.zeros(points.shape[:2] + (k, 4))
-    out[..., :m, 0] = live
-    out[..., :m, 1:3] = np.where(
-        live[..., None],
-        np.take_along_axis(closest, order[..., None], axis=2) - points[:, :, None, :],
-        0.0,
-    )
-    out[..., :m, 3] = np.where(live, d, 0.0)
-    return out
+@numba.njit(nogil=True)
+def _obstacle_slots(out, start, k, points, centre, half, yaw, valid
+                    ):  # pragma: no cover - compiled
+    """The ``obstacles`` field of ``out`` (B, n, size) at ``start``: each point's k nearest valid
+    boxes (signed distance, ties by index), as mask, closest point minus the point, distance;
+    empty slots stay zero."""
+    B, n, K = points.shape[0], points.shape[1], centre.shape[1]
+    dist = np.empty(K)
+    taken = np.empty(K, dtype=np.bool_)
+    for b in range(B):
+        for i in range(n):
+            px, py = points[b, i, 0], points[b, i, 1]
+            for j in range(K):
+                taken[j] = not valid[b, j]
+                dist[j] = box_distance(px, py, centre[b, j, 0], centre[b, j, 1], half[b, j, 0],
+                                       half[b, j, 1], yaw[b, j])
+            for m in range(min(k, K)):
+                best = -1
+                for j in range(K):  # the smallest remaining distance, lowest index first
+                    if not taken[j] and (best < 0 or dist[j] < dist[best]):
+                        best = j
+                if best < 0:
+                    break
+                taken[best] = True
+                c, s = math.cos(yaw[b, best]), math.sin(yaw[b, best])
+                lx = c * (px - centre[b, best, 0]) + s * (py - centre[b, best, 1])
+                ly = -s * (px - centre[b, best, 0]) + c * (py - centre[b, best, 1])
+                qx = min(max(lx, -half[b, best, 0]), half[b, best, 0])
+                qy = min(max(ly, -half[b, best, 1]), half[b, best, 1])
+                at = start + 4 * m
+                out[b, i, at] = 1.0
+                out[b, i, at + 1] = centre[b, best, 0] + (c * qx - s * qy) - px
+                out[b, i, at + 2] = centre[b, best, 1] + (s * qx + c * qy) - py
+                out[b, i, at + 3] = dist[best]
 
 
 @numba.njit(nogil=True)

@@ -176,15 +176,22 @@ def signed_distance_to_boxes(points, centres, half_extents, yaw) -> np.ndarray:
                          centres[..., 1], half_extents[..., 0], half_extents[..., 1], yaw)
 
 
-@numba.vectorize(nopython=True)
-def _box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
-    """Signed distance of point (px, py) to the box centred (cx, cy), half sizes (hx, hy),
-    rotated by yaw (a ufunc: compiled on first use, broadcasting like numpy)."""
+@numba.njit(nogil=True)
+def box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
+    """Signed distance (m) of the point (px, py) to the box centred (cx, cy) with half sizes
+    (hx, hy), rotated by yaw: the scalar form (compiled) of :func:`signed_distance_to_boxes`,
+    for other compiled loops."""
     c, s = math.cos(yaw), math.sin(yaw)
     rx, ry = px - cx, py - cy
     dx = abs(c * rx + s * ry) - hx  # world -> box frame, R(-yaw)
     dy = abs(-s * rx + c * ry) - hy
     return math.hypot(max(dx, 0.0), max(dy, 0.0)) + min(max(dx, dy), 0.0)
+
+
+@numba.vectorize(nopython=True)
+def _box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
+    """:func:`box_distance` as a ufunc (compiled on first use, broadcasting like numpy)."""
+    return box_distance(px, py, cx, cy, hx, hy, yaw)
 
 
 def any_point_near(points, centres, limit_sq, valid) -> np.ndarray:
