@@ -63,6 +63,7 @@ from .outcome import (
     with_scale_matrix,
 )
 from .scenario import Scenario
+from .score_kernel import graph_terms
 from .virtual_structure import ReferenceState, compose_nodes, path_increment
 
 __all__ = [
@@ -363,18 +364,13 @@ class TransportTask:
         diff = ref - own
         sq = np.einsum("bkni,bkni->bkn", diff, diff)
         err = np.sqrt(sq)
-        dsm = refs.sigma_ee[:, :, None] - refs.sigma_ee[:, None, :]
-        dsb = refs.sigma_base[:, :, None] - refs.sigma_base[:, None, :]
-        sync_i = np.sum(self.adjacency * (dsm**2 + dsb**2), axis=2)
+        sync_i, sync_error, sync_sq, gap_sum, gap_sq = graph_terms(
+            diff, refs.sigma_ee, refs.sigma_base, self.adjacency, self._edges)
         c = s.contacts
         collided = c.base_obstacle | c.base_base | c.arm_obstacle
         force = np.hypot(s.internal_force[..., 0], s.internal_force[..., 1])
-        E = self._edges
         denom = np.maximum(2.0 * self._n_edges, 1.0)
-        sync_error = np.where(E, np.maximum(np.abs(dsm), np.abs(dsb)), 0.0).max(axis=(1, 2))
-        gap = diff[:, :2, None, :, :] - diff[:, :2, :, None, :]  # [i, j]: diff_j - diff_i
-        gap_sq = np.where(E[:, None], np.einsum("bkijd,bkijd->bkij", gap, gap), 0.0)
-        formation_error = np.sqrt(gap_sq).sum(axis=(1, 2, 3)) / denom
+        formation_error = gap_sum / denom
         held = transform_points(s.object_pose, self._ee_off).mean(axis=1)
         obj_gap = s.object_pose[:, :2] - self._end
         object_to_end = np.hypot(obj_gap[:, 0], obj_gap[:, 1])
@@ -404,8 +400,8 @@ class TransportTask:
         acc, acc_i = self._acc, self._acc_int
         for j, key in enumerate(("ee_err", "base_err", "ee_vel_err", "base_vel_err")):
             acc[key] = acc[key] + mean_sq[:, j]
-        acc["sync_err"] = acc["sync_err"] + np.sum(E * (dsm**2 + dsb**2), axis=(1, 2)) / denom
-        acc["formation_err"] = acc["formation_err"] + gap_sq.sum(axis=(1, 2, 3)) / denom
+        acc["sync_err"] = acc["sync_err"] + sync_sq / denom
+        acc["formation_err"] = acc["formation_err"] + gap_sq / denom
         acc["saturation"] = acc["saturation"] + sat.mean(axis=1)
         acc["peak_force"] = np.maximum(acc["peak_force"], force.max(axis=1))
         acc["peak_grasp"] = np.maximum(acc["peak_grasp"], s.peak_grasp_force.max(axis=1))
