@@ -265,17 +265,22 @@ class FunctionBaseline(Baseline):
 def example_a_baseline(sigma_end: float = 100.0) -> FunctionBaseline:
     """Example A: ``X_r0(s) = [0.2 + 0.2 s, 0.1 + sin(s / 100)]`` m, for s in [0, sigma_end]."""
 
+    def pair(x, y):  # (..., 2) from two arrays (or a scalar x), filled in place
+        out = np.empty(np.shape(y) + (2,))
+        out[..., 0], out[..., 1] = x, y
+        return out
+
     def pos(s):
-        return np.stack([0.2 + 0.2 * s, 0.1 + np.sin(s / 100.0)], axis=-1)
+        return pair(0.2 + 0.2 * s, 0.1 + np.sin(s / 100.0))
 
     def d1(s):
-        return np.stack([np.full_like(s, 0.2), np.cos(s / 100.0) / 100.0], axis=-1)
+        return pair(0.2, np.cos(s / 100.0) / 100.0)
 
     def d2(s):
-        return np.stack([np.zeros_like(s), -np.sin(s / 100.0) / 1e4], axis=-1)
+        return pair(0.0, -np.sin(s / 100.0) / 1e4)
 
     def d3(s):
-        return np.stack([np.zeros_like(s), -np.cos(s / 100.0) / 1e6], axis=-1)
+        return pair(0.0, -np.cos(s / 100.0) / 1e6)
 
     return FunctionBaseline(pos, d1, d2, d3, sigma_start=0.0, sigma_end=sigma_end)
 
