@@ -359,3 +359,29 @@ def test_served_reference_velocity_is_the_derivative_of_the_served_position():
     miss = np.linalg.norm(central[:, 0] - nominal, axis=-1)
     assert np.median(miss) > 10 * np.median(err[:, 0])
     env.close()
+
+
+@pytest.mark.parametrize("lead", [(), (1,), (3, 4)])
+@pytest.mark.parametrize("zero_rates", [False, True])
+def test_node_kernel_equals_the_eq23_formulas(lead, zero_rates):
+    from nmm_envs.task.node_kernel import node_formulas
+
+    rng = np.random.default_rng(len(lead) + 7 * zero_rates)
+    phi, p1, p2, sd, sdd = (rng.normal(size=lead) for _ in range(5))
+    pos, d1, d2, yl, ydl, yddl = (rng.normal(size=lead + (2,)) for _ in range(6))
+    if zero_rates:
+        ydl, yddl, sdd = 0.0 * ydl, 0.0, 0.0
+    R = np.stack([np.stack([np.cos(phi), -np.sin(phi)], -1),
+                  np.stack([np.sin(phi), np.cos(phi)], -1)], -2)
+    S = np.array([[0.0, -1.0], [1.0, 0.0]])
+    q, qd, qdd = (np.einsum("...ij,...j->...i", R, np.broadcast_to(y, lead + (2,)))
+                  for y in (yl, ydl, yddl))
+    perp = lambda v: v @ S.T  # noqa: E731
+    g = d1 + p1[..., None] * perp(q)
+    vel = g * sd[..., None] + qd
+    acc = ((d2 + p2[..., None] * perp(q) - p1[..., None] ** 2 * q) * sd[..., None] ** 2
+           + g * np.asarray(sdd)[..., None] + qdd + 2 * p1[..., None] * sd[..., None] * perp(qd))
+    out = node_formulas(phi, p1, p2, pos, d1, d2, yl, ydl, yddl, sd, sdd)
+    for got, want in zip(out, (pos + q, vel, acc, g), strict=True):
+        assert got.shape == lead + (2,)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
