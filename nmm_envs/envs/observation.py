@@ -153,8 +153,8 @@ class ObservationLayout:
             idx, mask = self._neighbours(s, adjacency)  # (B, n, M) each
         else:
             idx, mask = np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0))
-        def f64(a, dtype=np.float64):
-            return np.ascontiguousarray(a, dtype=dtype)
+        def f64(a, dtype=np.float64):  # strided views pass as they are (no copies)
+            return np.asarray(a, dtype=dtype)
 
         e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
         _fill(out, self._starts, f64(s.ee_pos), f64(s.ee_vel), f64(s.base_pos), f64(s.base_vel),
