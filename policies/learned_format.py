@@ -15,7 +15,8 @@ A checkpoint is a folder (or the two files) ``policy.pt`` + ``policy.json``:
 
 The actor is the deterministic part of an SB3 policy: PPO's ``mlp_extractor.policy_net`` +
 ``action_net`` with the mean clipped to [-1, 1] (``head="clip"``), SAC's ``latent_pi`` + ``mu``
-squashed by tanh (``head="tanh"``). Inference here is plain numpy.
+squashed by tanh (``head="tanh"``); any other MLP actor (e.g. the TorchRL MAPPO actor of
+``baselines.mappo``) is written with :func:`export_mlp_actor`. Inference here is plain numpy.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "FORMAT",
     "VERSION",
     "DataPolicy",
+    "export_mlp_actor",
     "export_sb3_actor",
     "is_data_checkpoint",
     "load_data_policy",
@@ -169,6 +171,69 @@ def export_sb3_actor(model, out, layout, obs_transform: str = "none", vec_normal
         "act_size": int(model.action_space.shape[0]),
         "obs_transform": obs_transform,
         "obs_norm": norm,
+        "layout": {"k": layout.k, "H": layout.H, "K": layout.K,
+                   "neighbour_slots": layout.neighbour_slots, "n": layout.n,
+                   "size": layout.size},
+        "training": extra or {},
+    }
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pt, js = out / "policy.pt", out / "policy.json"
+    torch.save(tensors, pt)
+    js.write_text(json.dumps(meta, indent=1) + "\n")
+    return pt, js
+
+
+def export_mlp_actor(layers, out, layout, algo: str, activation: str, head: str,
+                     obs_transform: str = "none", extra: dict | None = None) -> tuple[Path, Path]:
+    """Write a deterministic MLP actor given as weight matrices as a data-only checkpoint.
+
+    Parameters
+    ----------
+    layers : list of (tensor or ndarray, tensor or ndarray)
+        ``(weight (out, in), bias (out,))`` of every hidden layer, then of the head (the
+        action mean before the head's squashing).
+    out : str or Path
+        Folder to write ``policy.pt`` and ``policy.json`` into (created).
+    layout : ObservationLayout
+        The per-agent layout the actor was trained on.
+    algo : str
+        The training algorithm, stored as ``meta["algo"]`` (e.g. ``"mappo"``).
+    activation : str
+        Hidden activation, one of ``"tanh"``, ``"relu"``.
+    head : str
+        ``"tanh"`` or ``"clip"``.
+    obs_transform : str
+        The feature transform of training.
+    extra : dict, optional
+        JSON-able training metadata, stored under ``"training"``.
+
+    Returns
+    -------
+    (Path, Path)
+        The two files.
+    """
+    import torch
+
+    if activation not in ACTIVATIONS or head not in HEADS:
+        raise ValueError(f"unknown activation {activation!r} or head {head!r}")
+    tensors = {}
+    ws = [torch.as_tensor(np.asarray(w, np.float32)) for w, _ in layers]
+    bs = [torch.as_tensor(np.asarray(b, np.float32)) for _, b in layers]
+    for i, (w, b) in enumerate(zip(ws[:-1], bs[:-1], strict=True)):
+        tensors[f"hidden.{i}.weight"], tensors[f"hidden.{i}.bias"] = w.clone(), b.clone()
+    tensors["head.weight"], tensors["head.bias"] = ws[-1].clone(), bs[-1].clone()
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "algo": algo,
+        "hidden": [int(w.shape[0]) for w in ws[:-1]],
+        "activation": activation,
+        "head": head,
+        "obs_size": int(ws[0].shape[1]),
+        "act_size": int(ws[-1].shape[0]),
+        "obs_transform": obs_transform,
+        "obs_norm": None,
         "layout": {"k": layout.k, "H": layout.H, "K": layout.K,
                    "neighbour_slots": layout.neighbour_slots, "n": layout.n,
                    "size": layout.size},
