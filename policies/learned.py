@@ -255,7 +255,8 @@ class LearnedPolicy(Policy):
     kind : str
         ``"data"`` or ``"sb3-zip"``.
     algo, mode : str
-        ``"ppo"`` / ``"sac"`` and ``"shared"`` / ``"central"`` (data checkpoints: shared).
+        ``"ppo"`` / ``"sac"`` (data checkpoints also ``"mappo"``, :mod:`baselines.mappo`) and
+        ``"shared"`` / ``"central"`` (data checkpoints: shared).
     meta : dict or None
         The ``policy.json`` content (data checkpoints).
     config : dict or None
