@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -95,3 +96,20 @@ def test_export_equals_the_torch_actor(tmp_path):
     got = net(obs.numpy().reshape(-1, layout.size)).reshape(7, 3, 4)
     assert np.abs(want).max() > 0.1  # not a trivial comparison of zeros
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "baselines" / "checkpoints" / "mappo_tracking"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHIPPED / "policy.json").is_file(), reason="no shipped MAPPO checkpoint")
+@pytest.mark.parametrize("task_id", ["ExampleA-v0", "ExampleB-v0", "Procedural-n5-s2-v0"])
+def test_shipped_mappo_delivers_on_the_ideal_backend(task_id):
+    from baselines import registry
+    from baselines.batch_eval import run_batch
+    from baselines.suite import get_suite
+
+    task = get_suite("default").task(task_id)
+    for r in run_batch(registry.resolve(f"sb3:{SHIPPED}"), task, task.episode_seeds[:2]):
+        assert r["delivered"] and r["failure"] is None, (task_id, r["seed"], r["failure"])
+        assert r["rms_ee_err"] < 0.05, (task_id, r["seed"], r["rms_ee_err"])
