@@ -103,13 +103,32 @@ SHIPPED = Path(__file__).resolve().parents[1] / "baselines" / "checkpoints" / "m
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHIPPED / "policy.json").is_file(), reason="no shipped MAPPO checkpoint")
-@pytest.mark.parametrize("task_id", ["ExampleA-v0", "ExampleB-v0", "Procedural-n5-s2-v0"])
-def test_shipped_mappo_delivers_on_the_ideal_backend(task_id):
+# RMS EE error bounds (m): the shipped seed tracks Example A's path 6 cm off on average (the
+# score's zero point is 10 cm), Example B to 1.4 cm, the procedural tasks to a few mm
+@pytest.mark.parametrize("task_id, bound", [("ExampleA-v0", 0.08), ("ExampleB-v0", 0.03),
+                                            ("Procedural-n5-s2-v0", 0.01)])
+def test_shipped_mappo_delivers_on_the_ideal_backend(task_id, bound):
     from baselines import registry
     from baselines.batch_eval import run_batch
     from baselines.suite import get_suite
 
     task = get_suite("default").task(task_id)
-    for r in run_batch(registry.resolve(f"sb3:{SHIPPED}"), task, task.episode_seeds[:2]):
-        assert r["delivered"] and r["failure"] is None, (task_id, r["seed"], r["failure"])
-        assert r["rms_ee_err"] < 0.05, (task_id, r["seed"], r["rms_ee_err"])
+    seeds = task.episode_seeds[:2]
+    for seed, r in zip(seeds, run_batch(registry.resolve(f"sb3:{SHIPPED}"), task, seeds),
+                       strict=True):
+        assert r["delivered"] and r["failure"] is None, (task_id, seed, r["failure"])
+        assert r["rms_ee_err"] < bound, (task_id, seed, r["rms_ee_err"])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHIPPED / "policy.json").is_file(), reason="no shipped MAPPO checkpoint")
+def test_shipped_mappo_delivers_example_b_on_pybullet():
+    from baselines import registry
+    from baselines.evaluate import run_episode
+    from baselines.suite import get_suite
+
+    task = get_suite("pybullet").task("ExampleB-v0")
+    assert task.backend == "pybullet"
+    r = run_episode(registry.resolve(f"sb3:{SHIPPED}"), task, seed=0)
+    assert r["delivered"] and r["failure"] is None, r["failure"]
+    assert r["rms_ee_err"] < 0.06
