@@ -42,15 +42,20 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
-from tensordict import TensorDict
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
-from tensordict.nn import TensorDictSequential as Seq
-from torchrl.collectors import Collector
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
-from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+try:
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+    from tensordict.nn import TensorDictSequential as Seq
+    from torchrl.collectors import Collector
+    from torchrl.data import Bounded, Categorical, Composite, Unbounded
+    from torchrl.envs import EnvBase
+    from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+    from torchrl.objectives import ClipPPOLoss, ValueEstimators
+except ImportError as exc:  # pragma: no cover - depends on the install
+    raise ImportError('MAPPO needs torchrl >= 0.15: pip install "nmm_envs[mappo]" (install '
+                      "torch==2.13.0 first for the CPU build)") from exc
 
 from baselines.actuators import ACTUATOR_PRESETS
 from baselines.mixture import make_mixture_vec_env
