@@ -6,12 +6,14 @@ Kept to seconds: two envs per component, 20-step episodes, one PPO iteration or 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+_START_METHOD = multiprocessing.get_start_method(allow_none=True)
 pytest.importorskip("torchrl")
 
 import torch  # noqa: E402
@@ -24,6 +26,11 @@ from nmm_envs.envs.observation import ObservationLayout  # noqa: E402
 from nmm_envs.task.procedural import ProceduralConfig  # noqa: E402
 from policies.learned import LearnedPolicy  # noqa: E402
 from policies.learned_format import load_data_policy  # noqa: E402
+
+# importing TorchRL switches multiprocessing to "spawn" for the whole process; collecting this
+# file must not change how the other test files' subprocess envs start
+if multiprocessing.get_start_method(allow_none=True) != _START_METHOD:
+    multiprocessing.set_start_method(_START_METHOD, force=True)
 
 torch.set_num_threads(1)
 
