@@ -147,12 +147,6 @@ def export_sb3_actor(model, out, layout, obs_transform: str = "none", vec_normal
     act_name = {torch.nn.Tanh: "tanh", torch.nn.ReLU: "relu"}.get(act)
     if act_name is None:
         raise ValueError(f"activation {act} is not supported (tanh, relu)")
-    tensors = {}
-    for i, lin in enumerate(hidden):
-        tensors[f"hidden.{i}.weight"] = lin.weight.detach().cpu().clone()
-        tensors[f"hidden.{i}.bias"] = lin.bias.detach().cpu().clone()
-    tensors["head.weight"] = head.weight.detach().cpu().clone()
-    tensors["head.bias"] = head.bias.detach().cpu().clone()
     norm = None
     if vec_normalize is not None and getattr(vec_normalize, "norm_obs", False):
         rms = vec_normalize.obs_rms
@@ -160,32 +154,14 @@ def export_sb3_actor(model, out, layout, obs_transform: str = "none", vec_normal
                 "var": np.asarray(rms.var, float).tolist(),
                 "clip_obs": float(vec_normalize.clip_obs),
                 "epsilon": float(vec_normalize.epsilon)}
-    meta = {
-        "format": FORMAT,
-        "version": VERSION,
-        "algo": name,
-        "hidden": [int(lin.out_features) for lin in hidden],
-        "activation": act_name,
-        "head": squash,
-        "obs_size": int(model.observation_space.shape[0]),
-        "act_size": int(model.action_space.shape[0]),
-        "obs_transform": obs_transform,
-        "obs_norm": norm,
-        "layout": {"k": layout.k, "H": layout.H, "K": layout.K,
-                   "neighbour_slots": layout.neighbour_slots, "n": layout.n,
-                   "size": layout.size},
-        "training": extra or {},
-    }
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    pt, js = out / "policy.pt", out / "policy.json"
-    torch.save(tensors, pt)
-    js.write_text(json.dumps(meta, indent=1) + "\n")
-    return pt, js
+    layers = [(lin.weight.detach().cpu(), lin.bias.detach().cpu()) for lin in [*hidden, head]]
+    return export_mlp_actor(layers, out, layout, name, act_name, squash, obs_transform, extra,
+                            obs_norm=norm)
 
 
 def export_mlp_actor(layers, out, layout, algo: str, activation: str, head: str,
-                     obs_transform: str = "none", extra: dict | None = None) -> tuple[Path, Path]:
+                     obs_transform: str = "none", extra: dict | None = None,
+                     obs_norm: dict | None = None) -> tuple[Path, Path]:
     """Write a deterministic MLP actor given as weight matrices as a data-only checkpoint.
 
     Parameters
@@ -207,6 +183,9 @@ def export_mlp_actor(layers, out, layout, algo: str, activation: str, head: str,
         The feature transform of training.
     extra : dict, optional
         JSON-able training metadata, stored under ``"training"``.
+    obs_norm : dict, optional
+        Observation statistics ``{"mean", "var", "clip_obs", "epsilon"}`` (JSON numbers);
+        None: the actor reads raw (transformed) observations.
 
     Returns
     -------
@@ -233,7 +212,7 @@ def export_mlp_actor(layers, out, layout, algo: str, activation: str, head: str,
         "obs_size": int(ws[0].shape[1]),
         "act_size": int(ws[-1].shape[0]),
         "obs_transform": obs_transform,
-        "obs_norm": None,
+        "obs_norm": obs_norm,
         "layout": {"k": layout.k, "H": layout.H, "K": layout.K,
                    "neighbour_slots": layout.neighbour_slots, "n": layout.n,
                    "size": layout.size},
