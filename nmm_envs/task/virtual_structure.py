@@ -173,7 +173,10 @@ def compose_nodes(b: BaselineState, offsets: np.ndarray, sd, sdd, scale, scale_r
     l = offsets
 
     def scaled(scale_like):
-        # Y l per node (before the rotation)
+        # Y l per node (before the rotation); a zero rate or acceleration stays a scalar zero,
+        # which node_formulas skips instead of reading a full array of zeros
+        if not np.any(scale_like):
+            return 0.0
         if np.ndim(scale_like) == 0 or uniform:  # uniform scale: the common case, kept cheap
             return np.asarray(scale_like, dtype=float)[..., None] * l
         y = as_scale_matrix(scale_like)[..., None, :, :]  # (..., 1, 2, 2)
