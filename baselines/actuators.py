@@ -46,17 +46,14 @@ class ActuatorRandomisation:
     lag: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
-        for name, lo_ok, hi_ok in (("gain", 0.0, np.inf), ("coupling", 0.0, 1.0),
-                                   ("lag", 0.0, 1.0)):
+        for name, allowed, inside in (("gain", "(0, inf)", lambda lo, hi: lo > 0),
+                                      ("coupling", "[0, 1]", lambda lo, hi: lo >= 0 and hi <= 1),
+                                      ("lag", "(0, 1]", lambda lo, hi: lo > 0 and hi <= 1)):
             lo, hi = getattr(self, name)
             if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
                 raise ValueError(f"{name}: need finite low <= high, got {(lo, hi)}")
-            if name == "gain" and lo <= 0:
-                raise ValueError(f"gain must be > 0, got {(lo, hi)}")
-            if name == "coupling" and not (lo_ok <= lo and hi <= hi_ok):
-                raise ValueError(f"coupling must lie in [0, 1], got {(lo, hi)}")
-            if name == "lag" and not (lo > 0 and hi <= 1):
-                raise ValueError(f"lag must lie in (0, 1], got {(lo, hi)}")
+            if not inside(lo, hi):
+                raise ValueError(f"{name} must lie in {allowed}, got {(lo, hi)}")
 
 
 ACTUATOR_PRESETS = {
