@@ -60,3 +60,84 @@ def test_box_distance_ufunc_signs_and_broadcasting():
     assert d.shape == (1, 3, 2)
     np.testing.assert_allclose(d[0, :, 0], [-0.5, 1.0, 1.0])  # inside, right of, above box 0
     np.testing.assert_allclose(d[0, 1, 1], 0.5)  # 0.5 m left of box 1
+
+
+def _function_twin(o, v, A, tau):
+    """The same sine baseline written as numpy callables (FunctionBaseline)."""
+    from nmm_envs.task.baseline import FunctionBaseline
+
+    o, v, A, tau = (np.asarray(x, float) for x in (o, v, A, tau))
+    return FunctionBaseline(lambda s: o + v * s[..., None] + A * np.sin(s[..., None] / tau),
+                            lambda s: v + A * np.cos(s[..., None] / tau) / tau,
+                            lambda s: -A * np.sin(s[..., None] / tau) / tau**2,
+                            lambda s: -A * np.cos(s[..., None] / tau) / tau**3)
+
+
+def test_sine_baseline_equals_its_formulas_and_example_a():
+    from nmm_envs.task.baseline import SineBaseline, example_a_baseline
+
+    s = np.linspace(-3.0, 120.0, 301).reshape(7, 43)
+    for args in [((0.2, 0.1), (0.2, 0.0), (0.0, 1.0), (np.inf, 100.0)),
+                 ((1.0, -2.0), (0.3, -0.4), (0.5, 0.7), (3.0, 7.0))]:
+        fast, ref = SineBaseline(*args).evaluate(s), _function_twin(*args).evaluate(s)
+        for f in ("pos", "d1", "d2", "phi", "dphi", "ddphi"):
+            np.testing.assert_allclose(getattr(fast, f), getattr(ref, f), rtol=1e-12,
+                                       atol=1e-15, err_msg=f)
+    # Example A's closed form, as the paper writes it
+    st = example_a_baseline().evaluate(s)
+    np.testing.assert_allclose(st.pos[..., 1], 0.1 + np.sin(s / 100.0), rtol=1e-15)
+    np.testing.assert_allclose(st.phi, np.arctan2(np.cos(s / 100.0) / 100.0, 0.2), rtol=1e-14)
+    with pytest.raises(ValueError, match="tau"):
+        SineBaseline((0, 0), (1, 0), (1, 1), (0.0, 1.0))
+    with pytest.raises(ValueError, match="origin"):
+        SineBaseline((0, np.nan), (1, 0))
+    with pytest.raises(ValueError, match="vanishes"):
+        SineBaseline((0, 0), (0, 0)).evaluate(np.array([1.0]))
+
+
+def test_stacked_batch_evaluation_equals_each_env_alone():
+    from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
+    from nmm_envs.task.baseline_batch import BaselineBatch
+
+    rng = np.random.default_rng(3)
+    polys = [PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (k, 2)), axis=0), speed=0.3,
+                              blend_length=0.4) for k in (2, 3, 5, 4)]
+    sines = [SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
+                          rng.uniform(1, 5, 2)) for _ in range(4)]
+    for items in (polys, sines):
+        batch = BaselineBatch(items)
+        assert batch.mode == "stacked"
+        s = rng.uniform(-2.0, 30.0, (4, 3, 5))
+        rows = np.array([3, 0, 2])
+        got = batch.evaluate(s[rows], rows)
+        for r, b in enumerate(rows):
+            want = items[b].evaluate(s[b])
+            for f in ("pos", "d1", "d2", "phi", "dphi", "ddphi"):
+                np.testing.assert_array_equal(getattr(got, f)[r], getattr(want, f), err_msg=f)
+        np.testing.assert_array_equal(batch.position(s), np.stack(
+            [items[b].position(s[b]) for b in range(4)]))
+
+
+def test_preview_nodes_equal_compose_nodes():
+    from nmm_envs.task.baseline import example_b_baseline
+    from nmm_envs.task.node_kernel import preview_nodes
+    from nmm_envs.task.virtual_structure import compose_nodes
+
+    rng = np.random.default_rng(5)
+    R, H, n = 3, 4, 5
+    sig = np.minimum(rng.uniform(0, 160, (R, 2, H + 1, n)), 150.0)
+    b = example_b_baseline().evaluate(sig)
+    ee_off, base_off = rng.normal(size=(R, n, 2)), rng.normal(size=(R, n, 2))
+    rate, v_s, end = rng.uniform(0, 2, (R, 2, n)), rng.uniform(0.5, 1.5, R), np.full(R, 150.0)
+    scales, rates = rng.uniform(0.5, 1, (R, H + 1)), rng.normal(size=(R, H + 1))
+    out = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
+    sd = np.where(sig < end[:, None, None, None], v_s[:, None, None, None], 0.0)
+    sd[:, :, 0] = rate
+    for k, off, y, yd in ((0, ee_off, 1.0, 0.0), (1, base_off, scales[..., None],
+                                                   rates[..., None])):
+        part = type(b)(*(getattr(b, f)[:, k] for f in ("sigma", "pos", "d1", "d2", "phi",
+                                                        "dphi", "ddphi")))
+        ref = compose_nodes(part, off[:, None], sd[:, k, ..., None], 0.0, y, yd, 0.0,
+                            uniform=True)
+        for q, f in enumerate(("pos", "vel", "acc", "dpos_dsigma")):
+            np.testing.assert_allclose(out[q, :, k], getattr(ref, f), rtol=1e-13, atol=1e-14)

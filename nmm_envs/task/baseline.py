@@ -15,9 +15,10 @@ Baselines are defined for every finite sigma (linearly extrapolated or analytic 
 ``[sigma_start, sigma_end]``); ``sigma_end`` says where the path is done (finite for
 polylines; ``inf`` unless given for function baselines, whose scenarios carry a duration).
 
-Three kinds:
+Four kinds:
 
-* :class:`FunctionBaseline` -- analytic callables (Example A: :func:`example_a_baseline`).
+* :class:`FunctionBaseline` -- analytic callables (any path; evaluated with numpy).
+* :class:`SineBaseline` -- a line plus a sine per axis (Example A: :func:`example_a_baseline`).
 * :class:`PiecewiseLinearBaseline` -- piecewise linear *in sigma* through knots
   ``(sigma_k, P_k)`` with every interior corner smoothed (Example B:
   :func:`example_b_baseline`).
@@ -50,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import quad
 
+from .baseline_kernel import POLYLINE, SINE, baseline_states, sine_terms, tangent_rates_array
 from .ramp_kernel import polyline_terms
 
 __all__ = [
@@ -59,6 +61,7 @@ __all__ = [
     "FunctionBaseline",
     "PiecewiseLinearBaseline",
     "PolylineBaseline",
+    "SineBaseline",
     "example_a_baseline",
     "example_b_baseline",
 ]
@@ -78,10 +81,6 @@ def wrap_angle(x: np.ndarray) -> np.ndarray:
     """Angles (rad) wrapped to [-pi, pi) (real arithmetic; the segment-heading offsets that it
     wraps are far from +-pi)."""
     return np.remainder(x + np.pi, 2.0 * np.pi) - np.pi
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,15 +111,22 @@ def baseline_state(s, x0, x1, x2, x3, heading) -> BaselineState:
     ``heading()`` returns phi_r (...,), called once the tangent is known to exist. The one home
     of the tangent-angle derivatives (single baselines and batches of them use it).
     """
-    # two-term sums written out (a reduction over a length-2 axis is slow in numpy)
-    sq = x1[..., 0] * x1[..., 0] + x1[..., 1] * x1[..., 1]
-    if np.any(sq <= 1e-24):
-        raise ValueError("baseline velocity vanishes: tangent angle undefined")
-    c12 = _cross(x1, x2)
-    dphi = c12 / sq
-    dot12 = x1[..., 0] * x2[..., 0] + x1[..., 1] * x2[..., 1]
-    ddphi = _cross(x1, x3) / sq - 2.0 * c12 * dot12 / sq**2
+    dphi, ddphi = tangent_rates_array(x1, x2, x3)  # raises where the velocity vanishes
     return BaselineState(s, x0, x1, x2, heading(), dphi, ddphi)
+
+
+_ROW0 = np.zeros(1, dtype=np.int64)
+
+
+def _compiled_evaluate(baseline, sigma) -> BaselineState:
+    """:meth:`Baseline.evaluate` of a baseline with ``kernel_kind`` and ``kernel_params()``."""
+    s = _as_sigma(sigma)
+    out = baseline_states(baseline.kernel_kind, s.reshape(1, -1), _ROW0,
+                          baseline.kernel_params())
+    vec = s.shape + (2,)
+    pos, d1, d2, phi, dphi, ddphi = out
+    return BaselineState(s, pos.reshape(vec), d1.reshape(vec), d2.reshape(vec),
+                         phi.reshape(s.shape), dphi.reshape(s.shape), ddphi.reshape(s.shape))
 
 
 class Baseline:
@@ -262,27 +268,74 @@ class FunctionBaseline(Baseline):
         return (self.d2(s + self._h) - self.d2(s - self._h)) / (2.0 * self._h)
 
 
-def example_a_baseline(sigma_end: float = 100.0) -> FunctionBaseline:
+class SineBaseline(Baseline):
+    """A line plus a sine per axis: ``X_c(s) = o_c + v_c s + A_c sin(s / tau_c)`` (c = x, y).
+
+    Its formulas are data, so batches of it are evaluated in one compiled pass
+    (:mod:`.baseline_kernel`); the tangent angle is ``atan2(y', x')`` in (-pi, pi].
+
+    Parameters
+    ----------
+    origin, slope : array_like (2,)
+        ``o`` (m) and ``v`` (m per unit sigma).
+    amplitude : array_like (2,)
+        ``A``, m (default none).
+    tau : array_like (2,)
+        The sine's sigma scale (one radian of phase per ``tau`` of sigma), > 0; ``inf``: none.
+    sigma_start, sigma_end : float
+        Where the path starts and ends (default 0 and inf).
+    """
+
+    kernel_kind = SINE
+
+    def __init__(self, origin, slope, amplitude=(0.0, 0.0), tau=(np.inf, np.inf),
+                 sigma_start: float = 0.0, sigma_end: float = np.inf) -> None:
+        parts = {}
+        for name, value in (("origin", origin), ("slope", slope), ("amplitude", amplitude),
+                            ("tau", tau)):
+            a = np.array(value, dtype=float)
+            if a.shape != (2,):
+                raise ValueError(f"{name} must have shape (2,), got {a.shape}")
+            if np.any(np.isnan(a)) or (name != "tau" and not np.all(np.isfinite(a))):
+                raise ValueError(f"{name} must be finite, got {a.tolist()}")
+            parts[name] = a
+        if not np.all(parts["tau"] > 0.0):
+            raise ValueError(f"tau must be > 0 (inf for no sine), got {parts['tau'].tolist()}")
+        if not np.isfinite(sigma_start) or np.isnan(sigma_end) or sigma_end <= sigma_start:
+            raise ValueError("need finite sigma_start < sigma_end")
+        self._p = np.concatenate([parts["origin"], parts["slope"], parts["amplitude"],
+                                  parts["tau"]])
+        self._p.flags.writeable = False
+        self.sigma_start, self.sigma_end = float(sigma_start), float(sigma_end)
+
+    def kernel_params(self) -> dict:
+        """The parameter set of :func:`~.baseline_kernel.baseline_states` (one row)."""
+        return {"sine": self._p[None]}
+
+    def _all(self, s: np.ndarray):
+        x = sine_terms(np.ravel(s), self._p)
+        return tuple(a.reshape(np.shape(s) + (2,)) for a in x)
+
+    def position(self, sigma) -> np.ndarray:
+        return self._all(_as_sigma(sigma))[0]
+
+    def d1(self, sigma) -> np.ndarray:
+        return self._all(_as_sigma(sigma))[1]
+
+    def d2(self, sigma) -> np.ndarray:
+        return self._all(_as_sigma(sigma))[2]
+
+    def d3(self, sigma) -> np.ndarray:
+        return self._all(_as_sigma(sigma))[3]
+
+    def evaluate(self, sigma) -> BaselineState:
+        return _compiled_evaluate(self, sigma)
+
+
+def example_a_baseline(sigma_end: float = 100.0) -> SineBaseline:
     """Example A: ``X_r0(s) = [0.2 + 0.2 s, 0.1 + sin(s / 100)]`` m, for s in [0, sigma_end]."""
-
-    def pair(x, y):  # (..., 2) from two arrays (or a scalar x), filled in place
-        out = np.empty(np.shape(y) + (2,))
-        out[..., 0], out[..., 1] = x, y
-        return out
-
-    def pos(s):
-        return pair(0.2 + 0.2 * s, 0.1 + np.sin(s / 100.0))
-
-    def d1(s):
-        return pair(0.2, np.cos(s / 100.0) / 100.0)
-
-    def d2(s):
-        return pair(0.0, -np.sin(s / 100.0) / 1e4)
-
-    def d3(s):
-        return pair(0.0, -np.cos(s / 100.0) / 1e6)
-
-    return FunctionBaseline(pos, d1, d2, d3, sigma_start=0.0, sigma_end=sigma_end)
+    return SineBaseline(origin=(0.2, 0.1), slope=(0.2, 0.0), amplitude=(0.0, 1.0),
+                        tau=(np.inf, 100.0), sigma_start=0.0, sigma_end=sigma_end)
 
 
 class PiecewiseLinearBaseline(Baseline):
@@ -370,11 +423,15 @@ class PiecewiseLinearBaseline(Baseline):
     def d3(self, sigma) -> np.ndarray:
         return self._all(sigma)[3]
 
-    def _raw_heading(self, sigma: np.ndarray, d1: np.ndarray) -> np.ndarray:
-        seg = np.clip(np.searchsorted(self._s, sigma, side="right") - 1, 0, len(self._v) - 1)
-        ref = self._theta[seg]
-        raw = np.arctan2(d1[..., 1], d1[..., 0])
-        return ref + wrap_angle(raw - ref)
+    kernel_kind = POLYLINE
+
+    def kernel_params(self) -> dict:
+        """The parameter set of :func:`~.baseline_kernel.baseline_states` (one row)."""
+        return dict(s0=self._s[:1], p0=self._p[:1], v0=self._v[:1], corners=self._s[None, 1:-1],
+                    widths=self._w[None], dv=self._dv[None], theta=self._theta[None])
+
+    def evaluate(self, sigma) -> BaselineState:
+        return _compiled_evaluate(self, sigma)
 
     def arc_length(self, sigma_a: float, sigma_b: float) -> float:
         a, b = float(_as_sigma(sigma_a)), float(_as_sigma(sigma_b))

@@ -1,26 +1,20 @@
 """The baselines of a batch of envs, evaluated in one call (leading env axis).
 
-A batch of ``ExampleA``/``ExampleB`` envs shares one baseline object and evaluates it directly;
-a procedural batch holds a different polyline per env, stacked into padded arrays (corners
-padded with zero velocity change, which contribute exactly nothing) so that one compiled
-pass evaluates them all. Any other mix falls back to one call per env (documented, slower).
-The polyline formulas live in :mod:`.ramp_kernel` (the single :class:`~.baseline.
-PiecewiseLinearBaseline` uses the same kernel); the tangent-angle derivatives come from
-:func:`~.baseline.baseline_state`, their one home.
+Baselines whose formulas are data (:class:`~.baseline.SineBaseline`, the smoothed polylines of
+:class:`~.baseline.PiecewiseLinearBaseline`) are evaluated in one compiled pass over the whole
+batch (:func:`~.baseline_kernel.baseline_states`): a batch sharing one baseline (ExampleA,
+ExampleB) uses one parameter set, a procedural batch stacks one polyline per env into padded
+arrays (corners padded with zero velocity change, which contribute exactly nothing). Any other
+baseline (e.g. :class:`~.baseline.FunctionBaseline`) is evaluated directly when shared, and
+with one call per env otherwise (documented, slower).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .baseline import (
-    Baseline,
-    BaselineState,
-    PiecewiseLinearBaseline,
-    baseline_state,
-    wrap_angle,
-)
-from .ramp_kernel import polyline_terms
+from .baseline import Baseline, BaselineState
+from .baseline_kernel import POLYLINE, SINE, baseline_states
 
 __all__ = ["BaselineBatch"]
 
@@ -59,47 +53,53 @@ class BaselineBatch:
 
     @property
     def mode(self) -> str:
-        """``"shared"``, ``"stacked"`` or ``"loop"``: how :meth:`evaluate` works."""
+        """How :meth:`evaluate` works: ``"shared"`` (one baseline object), ``"stacked"`` (a
+        different compiled baseline per env), ``"loop"`` (one call per env)."""
         return self._mode
 
     def _rebuild(self) -> None:
-        first = self._items[0]
-        if all(b is first for b in self._items):
-            self._mode = "shared"
+        items, first = self._items, self._items[0]
+        shared = all(b is first for b in items)
+        self._mode = "shared" if shared else "loop"
+        kind = getattr(first, "kernel_kind", None)
+        self._kind = None
+        if kind is None or not all(getattr(b, "kernel_kind", None) == kind for b in items):
             return
-        if not all(isinstance(b, PiecewiseLinearBaseline) for b in self._items):
-            self._mode = "loop"
+        self._kind = kind
+        B = len(items)
+        if shared:
+            self._which, self._params = np.zeros(B, dtype=np.int64), first.kernel_params()
             return
         self._mode = "stacked"
-        B = len(self._items)
-        C = max(len(b._w) for b in self._items)
-        self._s0 = np.array([b._s[0] for b in self._items])
-        self._p0 = np.stack([b._p[0] for b in self._items])
-        self._v0 = np.stack([b._v[0] for b in self._items])
-        self._cs = np.full((B, C), _PAD_KNOT)
-        self._w = np.ones((B, C))
-        self._dv = np.zeros((B, C, 2))
-        self._theta = np.zeros((B, C + 1))
-        for i, b in enumerate(self._items):
-            c = len(b._w)
-            self._cs[i, :c], self._w[i, :c], self._dv[i, :c] = b._s[1:-1], b._w, b._dv
-            self._theta[i, : c + 1] = b._theta
-            self._theta[i, c + 1 :] = b._theta[-1]
+        self._which = np.arange(B, dtype=np.int64)
+        if kind == SINE:
+            self._params = {"sine": np.concatenate([b.kernel_params()["sine"] for b in items])}
+            return
+        assert kind == POLYLINE
+        parts = [b.kernel_params() for b in items]
+        C = max(p["corners"].shape[1] for p in parts)
+        out = dict(s0=np.concatenate([p["s0"] for p in parts]),
+                   p0=np.concatenate([p["p0"] for p in parts]),
+                   v0=np.concatenate([p["v0"] for p in parts]),
+                   corners=np.full((B, C), _PAD_KNOT), widths=np.ones((B, C)),
+                   dv=np.zeros((B, C, 2)), theta=np.zeros((B, C + 1)))
+        for i, p in enumerate(parts):
+            c = p["corners"].shape[1]
+            out["corners"][i, :c], out["widths"][i, :c] = p["corners"][0], p["widths"][0]
+            out["dv"][i, :c] = p["dv"][0]
+            out["theta"][i, : c + 1] = p["theta"][0]
+            out["theta"][i, c + 1 :] = p["theta"][0, -1]
+        self._params = out
 
     def position(self, sigma: np.ndarray, rows=slice(None)) -> np.ndarray:
         """X_r0 (R, ..., 2) at ``sigma`` (R, ...) (env ``rows[r]``'s baseline), m."""
         s = np.asarray(sigma, dtype=float)
+        if self._kind is not None:
+            return baseline_states(self._kind, s, self._which[rows], self._params)[0]
         if self._mode == "shared":
             return self._items[0].position(s)
         envs = np.arange(len(self._items))[rows]
-        if self._mode == "loop":
-            return np.stack([self._items[b].position(s[i]) for i, b in enumerate(envs)])
-        return self._terms(s, rows)[0]
-
-    def _terms(self, s: np.ndarray, rows):
-        """:func:`~.ramp_kernel.polyline_terms` of the stacked polylines of ``rows``."""
-        return polyline_terms(s, self._s0[rows], self._p0[rows], self._v0[rows], self._cs[rows],
-                              self._w[rows], self._dv[rows])
+        return np.stack([self._items[b].position(s[i]) for i, b in enumerate(envs)])
 
     def evaluate(self, sigma: np.ndarray, rows=slice(None)) -> BaselineState:
         """All baseline quantities at ``sigma`` (R, ...): env ``rows[r]``'s at ``sigma[r]``.
@@ -113,22 +113,13 @@ class BaselineBatch:
             raise ValueError(f"sigma must have a leading env axis of {len(envs)}, got {s.shape}")
         if not np.all(np.isfinite(s)):
             raise ValueError("sigma must be finite (got NaN or inf)")
+        if self._kind is not None:
+            return BaselineState(s, *baseline_states(self._kind, s, self._which[rows],
+                                                     self._params))
         if self._mode == "shared":
             return self._items[0].evaluate(s)
-        if self._mode == "loop":
-            parts = [self._items[b].evaluate(s[i]) for i, b in enumerate(envs)]
-            return BaselineState(*(np.stack([getattr(p, f) for p in parts]) for f in _FIELDS))
-        x0, x1, x2, x3 = self._terms(s, rows)
-        cs = self._cs[rows].reshape((len(envs),) + (1,) * (s.ndim - 1) + (-1,))
-        theta = self._theta[rows]
-
-        def heading():
-            seg = np.sum(s[..., None] >= cs, axis=-1)
-            ref = np.take_along_axis(theta, seg.reshape(len(envs), -1), axis=1).reshape(s.shape)
-            raw = np.arctan2(x1[..., 1], x1[..., 0])
-            return ref + wrap_angle(raw - ref)
-
-        return baseline_state(s, x0, x1, x2, x3, heading)
+        parts = [self._items[b].evaluate(s[i]) for i, b in enumerate(envs)]
+        return BaselineState(*(np.stack([getattr(p, f) for p in parts]) for f in _FIELDS))
 
 
 _FIELDS = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")

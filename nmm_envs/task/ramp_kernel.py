@@ -13,7 +13,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["polyline_terms"]
+__all__ = ["polyline_terms", "ramp_point"]
 
 
 def polyline_terms(sigma, s0, p0, v0, corners, widths, dv):
@@ -47,40 +47,45 @@ def polyline_terms(sigma, s0, p0, v0, corners, widths, dv):
     return out[0], out[1], out[2], out[3]
 
 
+@numba.njit(nogil=True, inline="always")
+def ramp_point(x, e, s0, p0, v0, cs, w, dv):  # pragma: no cover - compiled
+    """X_r0, X', X'', X''' (8 scalars: x, y of each) of stacked polyline ``e`` at sigma ``x``."""
+    a0 = p0[e, 0] + (x - s0[e]) * v0[e, 0]
+    a1 = p0[e, 1] + (x - s0[e]) * v0[e, 1]
+    b0, b1 = v0[e, 0], v0[e, 1]
+    c0 = c1 = d0 = d1 = 0.0
+    for k in range(cs.shape[1]):
+        wk = w[e, k]
+        u = x - cs[e, k]
+        t = u / wk + 0.5
+        if t <= 0.0:
+            continue  # the window lies ahead: g = g' = g'' = g''' = 0
+        if t >= 1.0:
+            g, g1, g2, g3 = u, 1.0, 0.0, 0.0
+        else:
+            t2 = t * t
+            g = wk * (t2 * t2) * (t2 - 3.0 * t + 2.5)
+            g1 = t2 * t * (t * (6.0 * t - 15.0) + 10.0)
+            g2 = 30.0 * t2 * (t - 1.0) * (t - 1.0) / wk
+            g3 = 60.0 * t * (2.0 * t - 1.0) * (t - 1.0) / (wk * wk)
+        dx, dy = dv[e, k, 0], dv[e, k, 1]
+        a0 += g * dx
+        a1 += g * dy
+        b0 += g1 * dx
+        b1 += g1 * dy
+        c0 += g2 * dx
+        c1 += g2 * dy
+        d0 += g3 * dx
+        d1 += g3 * dy
+    return a0, a1, b0, b1, c0, c1, d0, d1
+
+
 @numba.njit(nogil=True)
 def _kernel(s, s0, p0, v0, cs, w, dv, out):  # pragma: no cover - compiled
     E, m = s.shape
-    C = cs.shape[1]
     for e in range(E):
         for j in range(m):
-            x = s[e, j]
-            a0 = p0[e, 0] + (x - s0[e]) * v0[e, 0]
-            a1 = p0[e, 1] + (x - s0[e]) * v0[e, 1]
-            b0, b1 = v0[e, 0], v0[e, 1]
-            c0 = c1 = d0 = d1 = 0.0
-            for k in range(C):
-                wk = w[e, k]
-                u = x - cs[e, k]
-                t = u / wk + 0.5
-                if t <= 0.0:
-                    continue  # the window lies ahead: g = g' = g'' = g''' = 0
-                if t >= 1.0:
-                    g, g1, g2, g3 = u, 1.0, 0.0, 0.0
-                else:
-                    t2 = t * t
-                    g = wk * (t2 * t2) * (t2 - 3.0 * t + 2.5)
-                    g1 = t2 * t * (t * (6.0 * t - 15.0) + 10.0)
-                    g2 = 30.0 * t2 * (t - 1.0) * (t - 1.0) / wk
-                    g3 = 60.0 * t * (2.0 * t - 1.0) * (t - 1.0) / (wk * wk)
-                dx, dy = dv[e, k, 0], dv[e, k, 1]
-                a0 += g * dx
-                a1 += g * dy
-                b0 += g1 * dx
-                b1 += g1 * dy
-                c0 += g2 * dx
-                c1 += g2 * dy
-                d0 += g3 * dx
-                d1 += g3 * dy
+            a0, a1, b0, b1, c0, c1, d0, d1 = ramp_point(s[e, j], e, s0, p0, v0, cs, w, dv)
             out[0, e, j, 0], out[0, e, j, 1] = a0, a1
             out[1, e, j, 0], out[1, e, j, 1] = b0, b1
             out[2, e, j, 0], out[2, e, j, 1] = c0, c1

@@ -49,6 +49,7 @@ from ..sim.rigid_fit import transform_points
 from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
 from .geometry import any_point_near, signed_distance_to_boxes
+from .node_kernel import preview_nodes
 from .outcome import (
     _SUMS,
     FAILURES,
@@ -270,14 +271,9 @@ class TransportTask:
             1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
         )
         rates = np.diff(scales, axis=1) / T  # (R, H + 1)
-        now = b  # (R, 2, H+1, n)
-        sd = np.where(now.sigma < end[:, None, None, None], v_s[:, None, None, None], 0.0)
-        sd[:, :, 0] = self._rate[rows]
-        ee = compose_nodes(_take(now, (slice(None), 0)), self._ee_off[rows][:, None],
-                           sd[:, 0, ..., None], 0.0, 1.0, 0.0, 0.0)
-        base = compose_nodes(_take(now, (slice(None), 1)), self._base_off[rows][:, None],
-                             sd[:, 1, ..., None], 0.0, scales[:, : H + 1, None],
-                             rates[:, :, None], 0.0, uniform=True)
+        nodes = preview_nodes(b, self._ee_off[rows], self._base_off[rows], self._rate[rows], v_s,
+                              end, scales[:, : H + 1], rates)
+        ee, base = (ReferenceState(b.sigma[:, k], *nodes[:, :, k], b.phi[:, k]) for k in (0, 1))
         cur, ahead = (slice(None), 0), (slice(None), slice(1, None))
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),

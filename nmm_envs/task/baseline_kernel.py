@@ -1,0 +1,168 @@
+"""Baseline states in one compiled pass (numba): the one home of the tangent-angle derivatives.
+
+For the baselines whose formulas are data (:class:`~.baseline.SineBaseline`, the smoothed
+polylines of :class:`~.baseline.PiecewiseLinearBaseline` through :mod:`.ramp_kernel`) the whole
+:class:`~.baseline.BaselineState` -- X_r0, X', X'', the tangent angle and its two sigma
+derivatives -- is computed point by point in one loop, for E parameter sets at once (row r of
+the sigmas uses parameter set ``which[r]``: one set shared by a batch, or one per env).
+
+Tangent derivatives (:func:`tangent_rates`), from X', X'', X''' with ``|X'|^2 = sq``::
+
+    phi'  = (X' x X'') / sq
+    phi'' = (X' x X''') / sq - 2 (X' x X'') (X' . X'') / sq^2
+
+Tangent angle: ``atan2(y', x')`` for sine baselines; for polylines the unwrapped segment
+heading ``theta_k`` of the segment the sigma lies on plus the wrapped difference to ``atan2``
+(continuous through the smoothed corners).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .ramp_kernel import ramp_point
+
+__all__ = ["POLYLINE", "SINE", "baseline_states", "sine_terms", "tangent_rates",
+           "tangent_rates_array"]
+
+SINE, POLYLINE = 0, 1
+"""Kinds of compiled baselines (the first argument of :func:`baseline_states`)."""
+
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+
+
+@numba.njit(nogil=True, inline="always")
+def tangent_rates(x1x, x1y, x2x, x2y, x3x, x3y):  # pragma: no cover - compiled
+    """(phi', phi'', |X'|^2) from the first three derivatives of X_r0 (scalars)."""
+    sq = x1x * x1x + x1y * x1y
+    c12 = x1x * x2y - x1y * x2x
+    dot12 = x1x * x2x + x1y * x2y
+    c13 = x1x * x3y - x1y * x3x
+    return c12 / sq, c13 / sq - 2.0 * c12 * dot12 / (sq * sq), sq
+
+
+@numba.njit(nogil=True, error_model="numpy")  # 0/0 gives nan: flagged, then raised
+def _rates_loop(x1, x2, x3, dphi, ddphi):  # pragma: no cover - compiled
+    bad = 0
+    for i in range(dphi.shape[0]):
+        a, b, sq = tangent_rates(x1[i, 0], x1[i, 1], x2[i, 0], x2[i, 1], x3[i, 0], x3[i, 1])
+        dphi[i], ddphi[i] = a, b
+        bad += sq <= 1e-24
+    return bad
+
+
+def tangent_rates_array(x1, x2, x3):
+    """phi' and phi'' (...,) from X', X'', X''' (..., 2); ValueError if X' vanishes."""
+    shape = np.shape(x1)[:-1]
+    flat = [np.ascontiguousarray(np.broadcast_to(a, shape + (2,)), np.float64).reshape(-1, 2)
+            for a in (x1, x2, x3)]
+    dphi, ddphi = np.empty(len(flat[0])), np.empty(len(flat[0]))
+    if _rates_loop(*flat, dphi, ddphi):
+        raise ValueError("baseline velocity vanishes: tangent angle undefined")
+    return dphi.reshape(shape), ddphi.reshape(shape)
+
+
+@numba.njit(nogil=True, inline="always")
+def sine_point(x, p):  # pragma: no cover - compiled
+    """X_r0 and its three derivatives (8 scalars) of a sine baseline with parameters ``p``
+    (8,): origin (2), slope (2), amplitude (2), sigma scale tau (2) of
+    ``X_c(s) = o_c + v_c s + A_c sin(s / tau_c)``."""
+    sx, sy = math.sin(x / p[6]), math.sin(x / p[7])
+    cx, cy = math.cos(x / p[6]), math.cos(x / p[7])
+    return (p[0] + p[2] * x + p[4] * sx, p[1] + p[3] * x + p[5] * sy,
+            p[2] + p[4] * cx / p[6], p[3] + p[5] * cy / p[7],
+            -p[4] * sx / (p[6] * p[6]), -p[5] * sy / (p[7] * p[7]),
+            -p[4] * cx / (p[6] * p[6] * p[6]), -p[5] * cy / (p[7] * p[7] * p[7]))
+
+
+@numba.njit(nogil=True)
+def _sine_loop(s, p, out):  # pragma: no cover - compiled
+    for j in range(s.shape[0]):
+        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(s[j], p)
+        out[0, j, 0], out[0, j, 1], out[1, j, 0], out[1, j, 1] = a0, a1, b0, b1
+        out[2, j, 0], out[2, j, 1], out[3, j, 0], out[3, j, 1] = c0, c1, e0, e1
+
+
+def sine_terms(sigma, p):
+    """X_r0, X', X'', X''' (m, 2) of the sine baseline with parameters ``p`` (8,) (see
+    :func:`sine_point`) at ``sigma`` (m,)."""
+    s = np.ascontiguousarray(sigma, dtype=np.float64)
+    out = np.empty((4, len(s), 2))
+    _sine_loop(s, np.ascontiguousarray(p, np.float64), out)
+    return out[0], out[1], out[2], out[3]
+
+
+@numba.njit(nogil=True, error_model="numpy")
+def _states(kind, sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, phi, dphi,
+            ddphi):  # pragma: no cover - compiled
+    R, m = sig.shape
+    C = cs.shape[1]
+    bad = 0
+    for r in range(R):
+        e = which[r]
+        for j in range(m):
+            x = sig[r, j]
+            if kind == SINE:
+                a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine[e])
+                ang = math.atan2(b1, b0)
+            else:
+                a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
+                seg = 0
+                for k in range(C):
+                    seg += x >= cs[e, k]
+                ref = theta[e, seg]
+                diff = math.atan2(b1, b0) - ref + _PI
+                ang = ref + ((diff % _TWO_PI) - _PI)
+            ra, rb, sq = tangent_rates(b0, b1, c0, c1, e0, e1)
+            bad += sq <= 1e-24
+            pos[r, j, 0], pos[r, j, 1] = a0, a1
+            d1[r, j, 0], d1[r, j, 1] = b0, b1
+            d2[r, j, 0], d2[r, j, 1] = c0, c1
+            phi[r, j], dphi[r, j], ddphi[r, j] = ang, ra, rb
+    return bad
+
+
+_NONE2 = np.zeros((1, 1))
+_NONE3 = np.zeros((1, 1, 2))
+
+
+def baseline_states(kind: int, sigma: np.ndarray, which: np.ndarray, params: dict):
+    """X_r0, X', X'' (R, ..., 2) and phi, phi', phi'' (R, ...) at ``sigma`` (R, ...).
+
+    Parameters
+    ----------
+    kind : int
+        :data:`SINE` or :data:`POLYLINE`.
+    sigma : ndarray (R, ...)
+        Finite path parameters; row r uses parameter set ``which[r]``.
+    which : ndarray (R,) of int
+    params : dict
+        ``{"sine": (E, 8)}`` or the stacked polyline arrays ``s0`` (E,), ``p0``, ``v0`` (E, 2),
+        ``corners``, ``widths`` (E, C), ``dv`` (E, C, 2) and ``theta`` (E, C + 1).
+
+    Raises
+    ------
+    ValueError
+        If the baseline's velocity vanishes somewhere (tangent angle undefined).
+    """
+    s = np.ascontiguousarray(sigma, dtype=np.float64)
+    R = s.shape[0]
+    flat = s.reshape(R, -1)
+    m = flat.shape[1]
+    pos, d1, d2 = np.empty((R, m, 2)), np.empty((R, m, 2)), np.empty((R, m, 2))
+    phi, dphi, ddphi = np.empty((R, m)), np.empty((R, m)), np.empty((R, m))
+    if kind == SINE:
+        args = (params["sine"], _NONE2[0], _NONE2, _NONE2, _NONE2, _NONE2, _NONE3, _NONE2)
+    else:
+        args = (_NONE2, params["s0"], params["p0"], params["v0"], params["corners"],
+                params["widths"], params["dv"], params["theta"])
+    bad = _states(kind, flat, np.ascontiguousarray(which, np.int64), *args, pos, d1, d2, phi,
+                  dphi, ddphi)
+    if bad:
+        raise ValueError("baseline velocity vanishes: tangent angle undefined")
+    vec, sca = s.shape + (2,), s.shape
+    return pos.reshape(vec), d1.reshape(vec), d2.reshape(vec), phi.reshape(sca), \
+        dphi.reshape(sca), ddphi.reshape(sca)
