@@ -141,3 +141,58 @@ def test_preview_nodes_equal_compose_nodes():
                             uniform=True)
         for q, f in enumerate(("pos", "vel", "acc", "dpos_dsigma")):
             np.testing.assert_allclose(out[q, :, k], getattr(ref, f), rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("terminate", [False, True])
+def test_step_terms_equal_the_reward_formulas(terminate):
+    from nmm_envs.task.score_kernel import step_terms
+
+    rng = np.random.default_rng(7)
+    B, n = 6, 4
+    own = [rng.normal(size=(B, n, 2)) for _ in range(4)]
+    ref = [rng.normal(size=(B, n, 2)) for _ in range(4)]
+    sm, sb = rng.uniform(0, 10, (B, n)), rng.uniform(0, 10, (B, n))
+    sm[0] = 10.0  # env 0 has reached the end
+    adj = rng.uniform(size=(B, n, n)) < 0.5
+    adj = adj | adj.transpose(0, 2, 1)
+    adj[:, np.arange(n), np.arange(n)] = False
+    edges = np.triu(adj, 1)
+    collided = rng.uniform(size=(B, n)) < 0.2
+    collided[0] = False
+    internal, actions = rng.normal(size=(B, n, 2)) * 50, rng.uniform(-1, 1, (B, n, 4))
+    clipped = rng.integers(0, 3, (B, n))
+    w = rng.uniform(0.1, 2.0, 8)
+    pose, ee_off = rng.normal(size=(B, 3)), rng.normal(size=(B, n, 2))
+    intact = np.array([True, True, False, True, True, True])
+    peak = rng.uniform(0, 100, (B, n))
+    held_at = lambda b: (np.stack([np.cos(pose[b, 2]) * ee_off[b, :, 0] - np.sin(pose[b, 2])  # noqa: E731
+                                   * ee_off[b, :, 1], np.sin(pose[b, 2]) * ee_off[b, :, 0]
+                                   + np.cos(pose[b, 2]) * ee_off[b, :, 1]], -1)
+                         + pose[b, :2]).mean(0)
+    end = pose[:, :2] + rng.normal(size=(B, 2)) * 0.01
+    end[0] = pose[0, :2]
+    tol, sigma_end = np.full(B, 0.02), np.full(B, 10.0)
+    t = step_terms(own, ref, sm, sb, adj, edges, collided, internal, actions, clipped, w, 400.0,
+                   pose, intact, peak, ee_off, end, tol, sigma_end, terminate)
+    sq = np.stack([np.sum((r - o) ** 2, -1) for r, o in zip(ref, own, strict=True)])
+    np.testing.assert_allclose(t["sq"], sq, rtol=1e-14)
+    sync = np.array([[sum(adj[b, i, j] * ((sm[b, i] - sm[b, j]) ** 2 + (sb[b, i] - sb[b, j]) ** 2)
+                          for j in range(n)) for i in range(n)] for b in range(B)])
+    force = np.linalg.norm(internal, axis=-1)
+    to_end = np.linalg.norm(pose[:, :2] - end, axis=-1)
+    delivered = intact & (to_end <= 0.02) & np.all(sm >= 10.0, axis=1)
+    failure = np.where(~intact, 1, np.where(terminate & collided.any(1), 2, 0))
+    rows = np.stack([-w[0] * (sq[0] + sq[1]), -w[1] * (sq[2] + sq[3]), -w[2] * sync,
+                     -w[3] * np.sum(actions**2, -1), -w[4] * collided,
+                     -w[5] * (force / 400.0) ** 2,
+                     np.broadcast_to((w[6] * delivered - w[7] * (failure > 0))[:, None], (B, n))])
+    np.testing.assert_allclose(t["rows"], rows, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(t["rewards"], rows.sum(0), rtol=1e-13, atol=1e-15)
+    assert delivered[0] and not delivered[2]
+    np.testing.assert_array_equal(t["env"][2], delivered)
+    np.testing.assert_array_equal(t["env"][3], failure)
+    gap = [held_at(b) - own[0][b].mean(0) for b in range(B)]
+    np.testing.assert_allclose(t["env"][1], np.linalg.norm(gap, axis=-1), rtol=1e-12)
+    np.testing.assert_allclose(t["env"][4:7], [force.max(1), peak.max(1),
+                                               np.abs(actions).max((1, 2))])
+    np.testing.assert_array_equal(t["env"][7], collided.sum(1))

@@ -1,11 +1,16 @@
-"""The graph (pairwise) terms of the transport task's score, as one compiled loop (numba).
+"""The transport task's per-step score terms as compiled loops (numba): the one home of their
+formulas (:meth:`~.transport.TransportTask._score` owns what they mean and how they combine).
 
-For every env and every pair of robots: the path-parameter differences
+Pairwise (graph) terms, for every env and pair of robots: the path-parameter differences
 ``dsm = sigma_ee,i - sigma_ee,j`` and ``dsb`` (bases), each agent's synchronisation penalty
 ``sum_j a_ij (dsm^2 + dsb^2)``, and over the graph's edges ``i < j`` the largest
 ``max(|dsm|, |dsb|)``, the sum of ``dsm^2 + dsb^2``, and the formation gaps
 ``|e_j - e_i|`` of the position errors ``e = reference - position`` (EEs and bases), summed
-and summed squared. :meth:`~.transport.TransportTask._score` owns what they mean.
+and summed squared (:func:`graph_terms`).
+
+Per agent and per env (:func:`step_terms`): the squared errors of EE/base position and velocity
+against the references, the internal-force norm, the collision flag, the seven reward terms of
+:data:`~.outcome.REWARD_TERMS` and their sum, delivery and failure, and the step's metrics.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["graph_terms"]
+__all__ = ["graph_terms", "step_terms"]
 
 
 def graph_terms(diff, sigma_ee, sigma_base, adjacency, edges):
@@ -50,25 +55,145 @@ def graph_terms(diff, sigma_ee, sigma_base, adjacency, edges):
     return sync_i, out[0], out[1], out[2], out[3]
 
 
+@numba.njit(nogil=True, inline="always")
+def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - compiled
+    n = sm.shape[1]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            dm = sm[b, i] - sm[b, j]
+            db = sb[b, i] - sb[b, j]
+            sq = dm * dm + db * db
+            if adj[b, i, j]:
+                acc += sq
+            if edges[b, i, j]:
+                out[0, b] = max(out[0, b], max(abs(dm), abs(db)))
+                out[1, b] += sq
+                for k in range(2):
+                    gx = diff[b, k, j, 0] - diff[b, k, i, 0]
+                    gy = diff[b, k, j, 1] - diff[b, k, i, 1]
+                    g2 = gx * gx + gy * gy
+                    out[2, b] += math.sqrt(g2)
+                    out[3, b] += g2
+        sync_i[b, i] = acc
+
+
 @numba.njit(nogil=True)
 def _kernel(diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - compiled
+    for b in range(sm.shape[0]):
+        _env_graph(b, diff, sm, sb, adj, edges, sync_i, out)
+
+
+def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
+               clipped, weights, force_limit, pose, intact, peak_grasp, ee_off, end, tol,
+               sigma_end, terminate_on_collision):
+    """Every per-step score term of B envs (n robots) in one pass.
+
+    Parameters
+    ----------
+    own, ref : sequence of 4 ndarrays (B, n, 2)
+        State and reference EE position, base position, EE velocity, base velocity.
+    sigma_ee, sigma_base : ndarray (B, n)
+        The references' path parameters.
+    adjacency, edges : ndarray (B, n, n) of bool
+        See :func:`graph_terms`.
+    collided : ndarray (B, n) of bool
+        Robot touched an obstacle or another base.
+    internal : ndarray (B, n, 2)
+        Internal forces, N.
+    actions : ndarray (B, n, 4)
+        Applied normalised actions; ``clipped`` (B, n) how many components were clipped.
+    weights : ndarray (8,)
+        Reward weights: tracking, velocity, synchronisation, effort, collision,
+        internal_force, delivery, failure (the last two make the terminal term).
+    force_limit : float
+        Normalises the internal force, N.
+    pose : ndarray (B, 3)
+        Object poses; ``intact`` (B,) bool; ``peak_grasp`` (B, n) grasp-force norms, N.
+    ee_off : ndarray (B, n, 2)
+        EE offsets (object frame: the held point is their mean at the pose).
+    end : ndarray (B, 2)
+        Where the object is delivered; ``tol`` (B,) the tolerance, m; ``sigma_end`` (B,).
+    terminate_on_collision : bool
+
+    Returns
+    -------
+    dict of ndarrays
+        ``sq`` (4, B, n) squared errors, ``force`` (B, n), ``rows`` (7, B, n) reward terms,
+        ``rewards`` (B, n), ``graph`` (4, B) (:func:`graph_terms`' env outputs), ``env`` (8, B):
+        object_to_end, centroid gap, delivered, failure code, the largest internal force,
+        grasp force and |action| of the step, and the number of colliding robots.
+    """
+    B, n = sigma_ee.shape
+    out = dict(sq=np.empty((4, B, n)), force=np.empty((B, n)), rows=np.empty((7, B, n)),
+               rewards=np.empty((B, n)), graph=np.zeros((4, B)), env=np.empty((8, B)))
+    _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
+          clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
+          sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), np.empty((B, n)),
+          out["sq"], out["force"], out["rows"], out["rewards"], out["graph"], out["env"])
+    return out
+
+
+@numba.njit(nogil=True)
+def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, internal, actions,
+          clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end, term_col,
+          diff, sync_i, sq, force, rows, rewards, graph, env):  # pragma: no cover - compiled
     B, n = sm.shape
     for b in range(B):
         for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                dm = sm[b, i] - sm[b, j]
-                db = sb[b, i] - sb[b, j]
-                sq = dm * dm + db * db
-                if adj[b, i, j]:
-                    acc += sq
-                if edges[b, i, j]:
-                    out[0, b] = max(out[0, b], max(abs(dm), abs(db)))
-                    out[1, b] += sq
-                    for k in range(2):
-                        gx = diff[b, k, j, 0] - diff[b, k, i, 0]
-                        gy = diff[b, k, j, 1] - diff[b, k, i, 1]
-                        g2 = gx * gx + gy * gy
-                        out[2, b] += math.sqrt(g2)
-                        out[3, b] += g2
-            sync_i[b, i] = acc
+            for k in range(4):
+                if k == 0:
+                    dx, dy = rxm[b, i, 0] - xm[b, i, 0], rxm[b, i, 1] - xm[b, i, 1]
+                elif k == 1:
+                    dx, dy = rxb[b, i, 0] - xb[b, i, 0], rxb[b, i, 1] - xb[b, i, 1]
+                elif k == 2:
+                    dx, dy = rvm[b, i, 0] - vm[b, i, 0], rvm[b, i, 1] - vm[b, i, 1]
+                else:
+                    dx, dy = rvb[b, i, 0] - vb[b, i, 0], rvb[b, i, 1] - vb[b, i, 1]
+                if k < 2:
+                    diff[b, k, i, 0], diff[b, k, i, 1] = dx, dy
+                sq[k, b, i] = dx * dx + dy * dy
+        _env_graph(b, diff, sm, sb, adj, edges, sync_i, graph)
+        # the object's state: held point, distance to the end, delivery and failure
+        c, s = math.cos(pose[b, 2]), math.sin(pose[b, 2])
+        hx = hy = mx = my = 0.0
+        done = True
+        for i in range(n):
+            hx += c * ee_off[b, i, 0] - s * ee_off[b, i, 1] + pose[b, 0]
+            hy += s * ee_off[b, i, 0] + c * ee_off[b, i, 1] + pose[b, 1]
+            mx += xm[b, i, 0]
+            my += xm[b, i, 1]
+            done = done and sm[b, i] >= sigma_end[b]
+        to_end = math.hypot(pose[b, 0] - end[b, 0], pose[b, 1] - end[b, 1])
+        delivered = intact[b] and to_end <= tol[b] and done
+        hits = 0
+        for i in range(n):
+            hits += collided[b, i]
+        failure = 0 if intact[b] else 1
+        if term_col and failure == 0 and hits > 0:
+            failure = 2
+        terminal = w[6] * delivered - w[7] * (failure > 0)
+        top_f = top_g = top_u = 0.0
+        for i in range(n):
+            f = math.hypot(internal[b, i, 0], internal[b, i, 1])
+            force[b, i] = f
+            eff = 0.0
+            for k in range(4):
+                a = actions[b, i, k]
+                eff += a * a
+                top_u = max(top_u, abs(a))
+            r0 = (sq[0, b, i] + sq[1, b, i]) * -w[0]
+            r1 = (sq[2, b, i] + sq[3, b, i]) * -w[1]
+            r2 = sync_i[b, i] * -w[2]
+            r3 = eff * -w[3]
+            r4 = collided[b, i] * -w[4]
+            r5 = (f / flimit) ** 2 * -w[5]
+            rows[0, b, i], rows[1, b, i], rows[2, b, i], rows[3, b, i] = r0, r1, r2, r3
+            rows[4, b, i], rows[5, b, i], rows[6, b, i] = r4, r5, terminal
+            rewards[b, i] = r0 + r1 + r2 + r3 + r4 + r5 + terminal
+            top_f = max(top_f, f)
+            top_g = max(top_g, peak_grasp[b, i])
+        env[0, b] = to_end
+        env[1, b] = math.hypot(hx / n - mx / n, hy / n - my / n)
+        env[2, b], env[3, b] = delivered, failure
+        env[4, b], env[5, b], env[6, b], env[7, b] = top_f, top_g, top_u, hits

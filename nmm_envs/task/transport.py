@@ -45,7 +45,6 @@ import numpy as np
 
 from ..sim.batch_state import BatchState
 from ..sim.ideal_contacts import PaddedObstacles
-from ..sim.rigid_fit import transform_points
 from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
 from .geometry import any_point_near, signed_distance_to_boxes
@@ -64,7 +63,7 @@ from .outcome import (
     with_scale_matrix,
 )
 from .scenario import Scenario
-from .score_kernel import graph_terms
+from .score_kernel import step_terms
 from .virtual_structure import ReferenceState, compose_nodes, path_increment
 
 __all__ = [
@@ -136,7 +135,9 @@ class TransportTask:
         self.T = first.control_period
         self.lookahead = first.transform.lookahead_steps
         self.horizon = int(preview_horizon)
-        self.weights = reward_weights or RewardWeights()
+        self.weights = w = reward_weights or RewardWeights()
+        self._weight_vector = np.array([w.tracking, w.velocity, w.synchronisation, w.effort,
+                                        w.collision, w.internal_force, w.delivery, w.failure])
         self.grasp_force_limit = float(grasp_force_limit)
         self.terminate_on_collision = bool(terminate_on_collision)
         B, n = self.num_envs, self.n
@@ -354,58 +355,41 @@ class TransportTask:
         return self._score(new, self._refs, actions, clipped)
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
-        w = self.weights
-        own = np.stack([s.ee_pos, s.base_pos, s.ee_vel, s.base_vel], axis=1)  # (B, 4, n, 2)
-        ref = np.stack([refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel], axis=1)
-        diff = ref - own
-        sq = np.einsum("bkni,bkni->bkn", diff, diff)
-        err = np.sqrt(sq)
-        sync_i, sync_error, sync_sq, gap_sum, gap_sq = graph_terms(
-            diff, refs.sigma_ee, refs.sigma_base, self.adjacency, self._edges)
         c = s.contacts
         collided = c.base_obstacle | c.base_base | c.arm_obstacle
-        force = np.hypot(s.internal_force[..., 0], s.internal_force[..., 1])
+        t = step_terms(
+            (s.ee_pos, s.base_pos, s.ee_vel, s.base_vel),
+            (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel), refs.sigma_ee,
+            refs.sigma_base, self.adjacency, self._edges, collided, s.internal_force, actions,
+            clipped, self._weight_vector, self.grasp_force_limit, s.object_pose, s.grasp_intact,
+            s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
+            self.terminate_on_collision)
+        sq, force, env = t["sq"], t["force"], t["env"]
+        sync_error, sync_sq, gap_sum, gap_sq = t["graph"]
+        err = np.sqrt(sq)
         denom = np.maximum(2.0 * self._n_edges, 1.0)
-        formation_error = gap_sum / denom
-        held = transform_points(s.object_pose, self._ee_off).mean(axis=1)
-        obj_gap = s.object_pose[:, :2] - self._end
-        object_to_end = np.hypot(obj_gap[:, 0], obj_gap[:, 1])
-        delivered = (s.grasp_intact & (object_to_end <= self._tol)
-                     & np.all(refs.sigma_ee >= self._sigma_end[:, None], axis=1))
-        failure = np.where(~s.grasp_intact, 1, 0)
-        if self.terminate_on_collision:
-            failure = np.where((failure == 0) & collided.any(axis=1), 2, failure)
-        rows = np.empty((len(REWARD_TERMS),) + collided.shape)  # REWARD_TERMS order
-        rows[0] = (sq[:, 0] + sq[:, 1]) * -w.tracking
-        rows[1] = (sq[:, 2] + sq[:, 3]) * -w.velocity
-        rows[2] = sync_i * -w.synchronisation
-        rows[3] = np.einsum("bni,bni->bn", actions, actions) * -w.effort
-        rows[4] = collided * -w.collision
-        rows[5] = (force / self.grasp_force_limit) ** 2 * -w.internal_force
-        rows[6] = (w.delivery * delivered - w.failure * (failure > 0))[:, None]
-        rewards = rows.sum(axis=0)
+        delivered, failure = env[2] > 0, env[3].astype(np.int64)
         sat = clipped / actions.shape[2]
-        centroid_gap = held - s.ee_pos.mean(axis=1)
-        per_agent = dict(ee_error=err[:, 0], base_error=err[:, 1], ee_velocity_error=err[:, 2],
-                         base_velocity_error=err[:, 3], internal_force=force, collision=collided,
+        per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
+                         base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
-        shared = dict(sync_error=sync_error, formation_error=formation_error,
-                      formation_scale=refs.scale, object_to_end=object_to_end,
-                      object_centroid_gap=np.hypot(centroid_gap[:, 0], centroid_gap[:, 1]))
+        shared = dict(sync_error=sync_error, formation_error=gap_sum / denom,
+                      formation_scale=refs.scale, object_to_end=env[0],
+                      object_centroid_gap=env[1])
         mean_sq = sq.mean(axis=2)
         acc, acc_i = self._acc, self._acc_int
         for j, key in enumerate(("ee_err", "base_err", "ee_vel_err", "base_vel_err")):
-            acc[key] = acc[key] + mean_sq[:, j]
+            acc[key] = acc[key] + mean_sq[j]
         acc["sync_err"] = acc["sync_err"] + sync_sq / denom
         acc["formation_err"] = acc["formation_err"] + gap_sq / denom
         acc["saturation"] = acc["saturation"] + sat.mean(axis=1)
-        acc["peak_force"] = np.maximum(acc["peak_force"], force.max(axis=1))
-        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], s.peak_grasp_force.max(axis=1))
-        acc["peak_u"] = np.maximum(acc["peak_u"], np.abs(actions).max(axis=(1, 2)) * self._u_max)
+        acc["peak_force"] = np.maximum(acc["peak_force"], env[4])
+        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], env[5])
+        acc["peak_u"] = np.maximum(acc["peak_u"], env[6] * self._u_max)
         acc_i["count"] = acc_i["count"] + 1
-        acc_i["collision_steps"] = acc_i["collision_steps"] + collided.any(axis=1)
+        acc_i["collision_steps"] = acc_i["collision_steps"] + (env[7] > 0)
         acc_i["collision_substeps"] = acc_i["collision_substeps"] + c.substeps
-        return StepOutcome(rewards, rows, per_agent, shared, delivered | (failure > 0),
+        return StepOutcome(t["rewards"], t["rows"], per_agent, shared, delivered | (failure > 0),
                            delivered, failure)
 
     def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
