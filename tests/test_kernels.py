@@ -196,3 +196,27 @@ def test_step_terms_equal_the_reward_formulas(terminate):
     np.testing.assert_allclose(t["env"][4:7], [force.max(1), peak.max(1),
                                                np.abs(actions).max((1, 2))])
     np.testing.assert_array_equal(t["env"][7], collided.sum(1))
+
+
+def test_advance_sigmas_is_eq27_on_both_structures():
+    from nmm_envs.task.path_kernel import advance_sigmas
+
+    rng = np.random.default_rng(11)
+    B, n, T = 5, 3, 0.1
+    sigma = rng.uniform(0, 10, (B, 2, n))
+    end = np.full(B, 9.5)
+    nominal, gamma = rng.uniform(0.05, 0.2, B), rng.uniform(0, 2, B)
+    w_pos, w_vel = rng.uniform(0, 1, B), rng.uniform(0, 1, B)
+    nodes = [rng.normal(size=(B, n, 2)) for _ in range(4)]
+    robots = [rng.normal(size=(B, n, 2)) for _ in range(4)]
+    phi = [rng.uniform(-3, 3, (B, n)) for _ in range(2)]
+    new, rate = advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, phi)
+    for k in range(2):  # EE structure, base structure
+        dl = np.concatenate([nodes[k] - robots[k], nodes[k + 2] - robots[k + 2]], -1)
+        t = np.stack([np.cos(phi[k]), np.sin(phi[k])], -1)
+        col = (slice(None), None)
+        proj = w_pos[col] * np.sum(t * dl[..., :2], -1) + w_vel[col] * np.sum(t * dl[..., 2:], -1)
+        inc = np.clip(nominal[col] - gamma[col] * proj, 0.0, 2.0 * nominal[col])
+        want = np.minimum(sigma[:, k] + inc, end[:, None])
+        np.testing.assert_allclose(new[:, k], want, rtol=1e-14)
+        np.testing.assert_allclose(rate[:, k], (want - sigma[:, k]) / T, rtol=1e-12, atol=1e-14)

@@ -70,8 +70,11 @@ def sine_point(x, p):  # pragma: no cover - compiled
     """X_r0 and its three derivatives (8 scalars) of a sine baseline with parameters ``p``
     (8,): origin (2), slope (2), amplitude (2), sigma scale tau (2) of
     ``X_c(s) = o_c + v_c s + A_c sin(s / tau_c)``."""
-    sx, sy = math.sin(x / p[6]), math.sin(x / p[7])
-    cx, cy = math.cos(x / p[6]), math.cos(x / p[7])
+    sx = cx = sy = cy = 0.0  # an axis without a sine contributes exact zeros
+    if p[4] != 0.0:
+        sx, cx = math.sin(x / p[6]), math.cos(x / p[6])
+    if p[5] != 0.0:
+        sy, cy = math.sin(x / p[7]), math.cos(x / p[7])
     return (p[0] + p[2] * x + p[4] * sx, p[1] + p[3] * x + p[5] * sy,
             p[2] + p[4] * cx / p[6], p[3] + p[5] * cy / p[7],
             -p[4] * sx / (p[6] * p[6]), -p[5] * sy / (p[7] * p[7]),
@@ -101,10 +104,19 @@ def _states(kind, sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, p
     R, m = sig.shape
     C = cs.shape[1]
     bad = 0
+    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = 0.0
     for r in range(R):
         e = which[r]
+        last = math.nan
         for j in range(m):
             x = sig[r, j]
+            if x == last:  # the same sigma as the previous point (nodes in step): same state
+                pos[r, j, 0], pos[r, j, 1] = a0, a1
+                d1[r, j, 0], d1[r, j, 1] = b0, b1
+                d2[r, j, 0], d2[r, j, 1] = c0, c1
+                phi[r, j], dphi[r, j], ddphi[r, j] = ang, ra, rb
+                continue
+            last = x
             if kind == SINE:
                 a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine[e])
                 ang = math.atan2(b1, b0)

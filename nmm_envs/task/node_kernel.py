@@ -131,6 +131,7 @@ def preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, scale_rates):
 def _preview(sig, phi, dphi, ddphi, pos, d1, d2, ee_off, base_off, rate, v_s, end, scales,
              srates, out):  # pragma: no cover - compiled
     R, _, M, n = phi.shape
+    ang = c = s = 0.0
     for r in range(R):
         for st in range(2):
             for j in range(M):
@@ -142,8 +143,10 @@ def _preview(sig, phi, dphi, ddphi, pos, d1, d2, ee_off, base_off, rate, v_s, en
                     else:
                         v = v_s[r] if sig[r, st, j, i] < end[r] else 0.0
                     lx, ly = off[r, i, 0], off[r, i, 1]
-                    ang = phi[r, st, j, i]
-                    q = node_point(math.cos(ang), math.sin(ang), dphi[r, st, j, i],
+                    if i == 0 or phi[r, st, j, i] != ang:
+                        ang = phi[r, st, j, i]
+                        c, s = math.cos(ang), math.sin(ang)
+                    q = node_point(c, s, dphi[r, st, j, i],
                                    ddphi[r, st, j, i], v, 0.0, y * lx, y * ly, yd * lx, yd * ly,
                                    0.0, 0.0, pos[r, st, j, i, 0], pos[r, st, j, i, 1],
                                    d1[r, st, j, i, 0], d1[r, st, j, i, 1], d2[r, st, j, i, 0],

@@ -120,13 +120,14 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     -------
     dict of ndarrays
         ``sq`` (4, B, n) squared errors, ``force`` (B, n), ``rows`` (7, B, n) reward terms,
-        ``rewards`` (B, n), ``graph`` (4, B) (:func:`graph_terms`' env outputs), ``env`` (8, B):
+        ``rewards`` (B, n), ``graph`` (4, B) (:func:`graph_terms`' env outputs), ``env`` (13, B):
         object_to_end, centroid gap, delivered, failure code, the largest internal force,
-        grasp force and |action| of the step, and the number of colliding robots.
+        grasp force and |action| of the step, the number of colliding robots, the team means
+        of the four squared errors and the mean fraction of clipped action components.
     """
     B, n = sigma_ee.shape
     out = dict(sq=np.empty((4, B, n)), force=np.empty((B, n)), rows=np.empty((7, B, n)),
-               rewards=np.empty((B, n)), graph=np.zeros((4, B)), env=np.empty((8, B)))
+               rewards=np.empty((B, n)), graph=np.zeros((4, B)), env=np.empty((13, B)))
     _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
           clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
           sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), np.empty((B, n)),
@@ -173,8 +174,14 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
         if term_col and failure == 0 and hits > 0:
             failure = 2
         terminal = w[6] * delivered - w[7] * (failure > 0)
-        top_f = top_g = top_u = 0.0
+        top_f = top_g = top_u = clip_sum = 0.0
+        e0 = e1 = e2 = e3 = 0.0
         for i in range(n):
+            e0 += sq[0, b, i]
+            e1 += sq[1, b, i]
+            e2 += sq[2, b, i]
+            e3 += sq[3, b, i]
+            clip_sum += clipped[b, i] / actions.shape[2]
             f = math.hypot(internal[b, i, 0], internal[b, i, 1])
             force[b, i] = f
             eff = 0.0
@@ -197,3 +204,5 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
         env[1, b] = math.hypot(hx / n - mx / n, hy / n - my / n)
         env[2, b], env[3, b] = delivered, failure
         env[4, b], env[5, b], env[6, b], env[7, b] = top_f, top_g, top_u, hits
+        env[8, b], env[9, b], env[10, b], env[11, b] = e0 / n, e1 / n, e2 / n, e3 / n
+        env[12, b] = clip_sum / n

@@ -62,9 +62,10 @@ from .outcome import (
     _splice,
     with_scale_matrix,
 )
+from .path_kernel import advance_sigmas
 from .scenario import Scenario
 from .score_kernel import step_terms
-from .virtual_structure import ReferenceState, compose_nodes, path_increment
+from .virtual_structure import ReferenceState, compose_nodes
 
 __all__ = [
     "FAILURES",
@@ -265,9 +266,13 @@ class TransportTask:
         counts = np.empty((R, H + 2), dtype=np.int64)
         counts[:, 0] = self.count[rows]
         L = self._tr_L[rows]
-        for j in range(H + 1):
-            c = counts[:, j]
-            counts[:, j + 1] = np.where(near[:, j], np.minimum(c + 1, L), np.maximum(c - 1, 0))
+        if near.any():
+            for j in range(H + 1):
+                c = counts[:, j]
+                counts[:, j + 1] = np.where(near[:, j], np.minimum(c + 1, L),
+                                            np.maximum(c - 1, 0))
+        else:  # nothing detected: every count steps down to 0
+            counts[:, 1:] = np.maximum(counts[:, :1] - np.arange(1, H + 2), 0)
         scales = self._tr_a[rows][:, None] * (
             1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
         )
@@ -334,19 +339,11 @@ class TransportTask:
             Number of action components that had to be clipped.
         """
         refs, T = self._refs, self.T
-        node_pos = np.stack([refs.ee.pos, refs.base.pos], axis=1)  # (B, 2, n, 2)
-        node_vel = np.stack([refs.ee.vel, refs.base.vel], axis=1)
-        dl = np.concatenate(
-            [node_pos - np.stack([prev.ee_pos, prev.base_pos], axis=1),
-             node_vel - np.stack([prev.ee_vel, prev.base_vel], axis=1)], axis=-1
-        )
-        phi = np.stack([refs.ee.phi, refs.base.phi], axis=1)
-        col = (slice(None), None, None)
-        inc, _ = path_increment(dl, phi, (T * self._v_s)[col], self._gamma[col],
-                                self._w_pos[col], self._w_vel[col])
-        old = self._sigma
-        self._sigma = np.minimum(old + inc, self._sigma_end[col])
-        self._rate = (self._sigma - old) / T
+        self._sigma, self._rate = advance_sigmas(
+            self._sigma, self._sigma_end, T, T * self._v_s, self._gamma, self._w_pos,
+            self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
+            (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
+            (refs.ee.phi, refs.base.phi))
         c = self.count
         self.count = np.where(self._near_now, np.minimum(c + 1, self._tr_L), np.maximum(c - 1, 0))
         self.count = self.count.astype(np.int64)
@@ -376,13 +373,12 @@ class TransportTask:
         shared = dict(sync_error=sync_error, formation_error=gap_sum / denom,
                       formation_scale=refs.scale, object_to_end=env[0],
                       object_centroid_gap=env[1])
-        mean_sq = sq.mean(axis=2)
         acc, acc_i = self._acc, self._acc_int
         for j, key in enumerate(("ee_err", "base_err", "ee_vel_err", "base_vel_err")):
-            acc[key] = acc[key] + mean_sq[j]
+            acc[key] = acc[key] + env[8 + j]
         acc["sync_err"] = acc["sync_err"] + sync_sq / denom
         acc["formation_err"] = acc["formation_err"] + gap_sq / denom
-        acc["saturation"] = acc["saturation"] + sat.mean(axis=1)
+        acc["saturation"] = acc["saturation"] + env[12]
         acc["peak_force"] = np.maximum(acc["peak_force"], env[4])
         acc["peak_grasp"] = np.maximum(acc["peak_grasp"], env[5])
         acc["peak_u"] = np.maximum(acc["peak_u"], env[6] * self._u_max)

@@ -42,6 +42,7 @@ import numpy as np
 
 from .baseline import Baseline, BaselineState, _as_sigma
 from .node_kernel import node_formulas
+from .path_kernel import increments
 
 __all__ = [
     "FormationTransform",
@@ -448,7 +449,7 @@ class PathParameterUpdate:
 
 
 def path_increment(dl, phi, nominal, gamma, w_pos, w_vel, min_rate=0.0, max_rate=2.0):
-    """Eq. 27's clipped increment, the one formula both the env and the MPC use (no checks).
+    """Eq. 27's clipped increment (array form of :mod:`.path_kernel`; no checks).
 
     ``clip(nominal - gamma Z dl, min_rate nominal, max_rate nominal)`` with
     ``Z dl = w_pos t . dl[:2] + w_vel t . dl[2:]`` and ``t = (cos phi, sin phi)``.
@@ -470,11 +471,7 @@ def path_increment(dl, phi, nominal, gamma, w_pos, w_vel, min_rate=0.0, max_rate
     clipped : ndarray (...,) of bool
         Where the bound is active.
     """
-    c, s = np.cos(phi), np.sin(phi)
-    proj = w_pos * (c * dl[..., 0] + s * dl[..., 1]) + w_vel * (c * dl[..., 2] + s * dl[..., 3])
-    raw = nominal - gamma * proj
-    lo, hi = min_rate * nominal, max_rate * nominal
-    return np.clip(raw, lo, hi), (raw < lo) | (raw > hi)
+    return increments(dl, phi, nominal, gamma, w_pos, w_vel, min_rate, max_rate)
 
 
 def update_path_parameter(sigma, dl, phi, law: PathParameterUpdate | None = None, gamma=None
