@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nmm_envs.task.geometry import any_point_near, signed_distance_to_boxes
+from nmm_envs.task.geometry import formation_detections, signed_distance_to_boxes
 from nmm_envs.task.score_kernel import graph_terms
 
 
@@ -36,19 +36,6 @@ def test_graph_terms_equal_the_pairwise_formulas(n):
     np.testing.assert_allclose(gap_sq, g2.sum(axis=(1, 2, 3)), atol=1e-12)
     np.testing.assert_allclose(gap_sum, np.sqrt(g2).sum(axis=(1, 2, 3)), atol=1e-12)
     assert sync_max[0] == sync_sq[0] == gap_sum[0] == 0.0
-
-
-def test_any_point_near_is_the_bounding_circle_test():
-    rng = np.random.default_rng(0)
-    R, K = 40, 3
-    pts = rng.uniform(-5, 5, (R, 4, 3, 2))
-    centres = rng.uniform(-5, 5, (R, K, 2))
-    limit = rng.uniform(0, 2, (R, K)) ** 2
-    valid = rng.random((R, K)) < 0.7
-    gap = pts[:, :, :, None, :] - centres[:, None, None]
-    want = ((np.sum(gap * gap, -1) <= limit[:, None, None]) & valid[:, None, None]).any((1, 2, 3))
-    assert want.any() and not want.all()
-    np.testing.assert_array_equal(any_point_near(pts, centres, limit, valid), want)
 
 
 def test_box_distance_ufunc_signs_and_broadcasting():
@@ -220,3 +207,30 @@ def test_advance_sigmas_is_eq27_on_both_structures():
         want = np.minimum(sigma[:, k] + inc, end[:, None])
         np.testing.assert_allclose(new[:, k], want, rtol=1e-14)
         np.testing.assert_allclose(rate[:, k], (want - sigma[:, k]) / T, rtol=1e-12, atol=1e-14)
+
+
+def test_formation_detections_equal_predict_detections():
+    from nmm_envs.task.baseline import example_b_baseline
+    from nmm_envs.task.geometry import Boxes, predict_detections
+    from nmm_envs.task.virtual_structure import VirtualStructure
+
+    rng = np.random.default_rng(2)
+    base, H, la, T = example_b_baseline(), 4, 3, 0.1
+    R, n, K = 6, 3, 3
+    off, a = rng.normal(size=(R, n, 2)), rng.uniform(0.6, 1.0, R)
+    centre = rng.uniform([0, -1], [30, 2], (R, K, 2))
+    half, yaw = rng.uniform(0.1, 1.0, (R, K, 2)), rng.uniform(-1, 1, (R, K))
+    valid = rng.uniform(size=(R, K)) < 0.7
+    rng_det = rng.uniform(0.2, 1.5, R)
+    sigma = rng.uniform(0, 140, (R, n))
+    steps = np.arange(H + 1 + la) * T
+    st = base.evaluate(sigma[:, None, :] + steps[None, :, None])
+    got = formation_detections(st.pos[:, : H + 1], st.phi[:, : H + 1], st.pos[:, H + 1:],
+                               st.phi[:, H + 1:], off, a, centre, half, yaw,
+                               np.hypot(half[..., 0], half[..., 1]), valid, rng_det, la)
+    for r in range(R):
+        boxes = Boxes(centre[r][valid[r]], half[r][valid[r]], yaw[r][valid[r]])
+        vs = VirtualStructure(base, a[r] * off[r])
+        want = predict_detections(vs, sigma[r], boxes, rng_det[r], T, H + 1, la)
+        np.testing.assert_array_equal(got[r], want)
+    assert got.any() and not got.all()

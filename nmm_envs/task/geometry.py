@@ -17,8 +17,9 @@ Conventions
   (equality) is not an overlap.
 
 Formation-transform detection (:func:`detect_obstacles`, :func:`predict_detections`) lives here
-too: it needs only node positions of a structure, which it gets through :class:`FormationLike`
-(so this module imports nothing else from the package).
+too: it needs only node positions of a structure, which it gets through :class:`FormationLike`;
+the batched form (:func:`formation_detections`) places the nodes itself with eq. 23's compiled
+node formula (:mod:`.node_kernel`, the only other module imported).
 """
 
 from __future__ import annotations
@@ -30,12 +31,14 @@ from typing import Protocol
 import numba
 import numpy as np
 
+from .node_kernel import node_point
+
 __all__ = [
-    "any_point_near",
     "Boxes",
     "FormationLike",
     "box_signed_distance",
     "detect_obstacles",
+    "formation_detections",
     "disc_overlaps_box",
     "points_near_boxes",
     "predict_detections",
@@ -194,47 +197,82 @@ def _box_distance(px, py, cx, cy, hx, hy, yaw):  # pragma: no cover - compiled
     return box_distance(px, py, cx, cy, hx, hy, yaw)
 
 
-def any_point_near(points, centres, limit_sq, valid) -> np.ndarray:
-    """Per env: whether any point lies within the squared distance ``limit_sq`` of a valid
-    centre (a bounding-circle prefilter; compiled loop).
+def formation_detections(pos, phi, pos_ahead, phi_ahead, offsets, scale, centres, half_extents,
+                         yaw, radius, valid, detection_range, lookahead_steps: int) -> np.ndarray:
+    """The detection flags of B envs' formations (the batched :func:`predict_detections`).
+
+    Env r's nodes at step t are ``X_r0 + R(phi) (a l_i)`` (eq. 23 at scale ``a``, the
+    untransformed formation); ``hit_t`` says whether any valid box comes within the detection
+    range of any node (:func:`box_distance`; a bounding circle skips far boxes) and the flag of
+    step j is ``any(hit_j .. hit_{j + lookahead_steps})``. One compiled pass.
 
     Parameters
     ----------
-    points : ndarray (R, ..., 2)
-        Each env's points, m.
-    centres : ndarray (R, K, 2)
-        Each env's (padded) centres, m.
-    limit_sq : ndarray (R, K)
-        Squared distance limits, m^2 (a point at exactly the limit counts as near).
-    valid : ndarray (R, K) of bool
-        Which centres exist.
+    pos, phi : ndarray (R, M, n, 2), (R, M, n)
+        Baseline points and tangent angles at the nodes' sigmas for the M flagged steps.
+    pos_ahead, phi_ahead : ndarray (R, lookahead_steps, n, 2), (R, lookahead_steps, n)
+        The same for the ``lookahead_steps`` steps after them.
+    offsets : ndarray (R, n, 2)
+        Node offsets l_i, m; ``scale`` (R,) the untransformed scale a.
+    centres, half_extents : ndarray (R, K, 2)
+        Each env's padded boxes, m; ``yaw``, ``radius`` (R, K) orientation (rad) and bounding
+        radius (m); ``valid`` (R, K) which boxes exist.
+    detection_range : ndarray (R,)
+        m.
 
     Returns
     -------
-    ndarray (R,) of bool
+    ndarray (R, M) of bool
     """
-    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(len(points), -1, 2)
-    out = np.zeros(len(pts), dtype=np.bool_)
-    _any_near(pts, np.ascontiguousarray(centres, np.float64),
-              np.ascontiguousarray(limit_sq, np.float64), np.ascontiguousarray(valid, np.bool_),
-              out)
-    return out
+    f = np.ascontiguousarray
+    R, M = np.shape(phi)[:2]
+    near = np.zeros((R, M), dtype=np.bool_)
+    _formation_hits(f(pos, np.float64), f(phi, np.float64), f(pos_ahead, np.float64),
+                    f(phi_ahead, np.float64), f(offsets, np.float64), f(scale, np.float64),
+                    f(centres, np.float64), f(half_extents, np.float64), f(yaw, np.float64),
+                    f(radius, np.float64), f(valid, np.bool_), f(detection_range, np.float64),
+                    int(lookahead_steps), near)
+    return near
 
 
 @numba.njit(nogil=True)
-def _any_near(pts, centres, limit, valid, out):  # pragma: no cover - compiled
-    for r in range(pts.shape[0]):
-        for k in range(centres.shape[1]):
-            if not valid[r, k]:
-                continue
-            cx, cy, lim = centres[r, k, 0], centres[r, k, 1], limit[r, k]
-            for j in range(pts.shape[1]):
-                dx, dy = pts[r, j, 0] - cx, pts[r, j, 1] - cy
-                if dx * dx + dy * dy <= lim:
-                    out[r] = True
+def _formation_hits(pos_a, phi_a, pos_b, phi_b, off, scale, centre, half, yaw, radius, valid,
+                    rng, la, near):  # pragma: no cover - compiled
+    R, Ma, n = phi_a.shape
+    Mb, K = phi_b.shape[1], centre.shape[1]
+    hit = np.zeros(Ma + Mb, dtype=np.bool_)
+    for r in range(R):
+        a = scale[r]
+        for t in range(Ma + Mb):
+            hit[t] = False
+            for i in range(n):
+                if t < Ma:
+                    ang, bx, by = phi_a[r, t, i], pos_a[r, t, i, 0], pos_a[r, t, i, 1]
+                else:
+                    u = t - Ma
+                    ang, bx, by = phi_b[r, u, i], pos_b[r, u, i, 0], pos_b[r, u, i, 1]
+                q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0,
+                               a * off[r, i, 0], a * off[r, i, 1], 0.0, 0.0, 0.0, 0.0, bx, by,
+                               0.0, 0.0, 0.0, 0.0)
+                x, y = q[0], q[1]
+                for k in range(K):
+                    if not valid[r, k]:
+                        continue
+                    dx, dy = x - centre[r, k, 0], y - centre[r, k, 1]
+                    lim = rng[r] + radius[r, k] + 1e-9  # |d| >= |p - c| - radius
+                    if dx * dx + dy * dy > lim * lim:
+                        continue
+                    if box_distance(x, y, centre[r, k, 0], centre[r, k, 1], half[r, k, 0],
+                                    half[r, k, 1], yaw[r, k]) <= rng[r]:
+                        hit[t] = True
+                        break
+                if hit[t]:
                     break
-            if out[r]:
-                break
+        for j in range(Ma):
+            for t in range(j, j + la + 1):
+                if hit[t]:
+                    near[r, j] = True
+                    break
 
 
 def box_signed_distance(

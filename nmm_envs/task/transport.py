@@ -47,7 +47,7 @@ from ..sim.batch_state import BatchState
 from ..sim.ideal_contacts import PaddedObstacles
 from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
-from .geometry import any_point_near, signed_distance_to_boxes
+from .geometry import formation_detections
 from .node_kernel import preview_nodes
 from .outcome import (
     _SUMS,
@@ -65,7 +65,7 @@ from .outcome import (
 from .path_kernel import advance_sigmas
 from .scenario import Scenario
 from .score_kernel import step_terms
-from .virtual_structure import ReferenceState, compose_nodes
+from .virtual_structure import ReferenceState
 
 __all__ = [
     "FAILURES",
@@ -80,12 +80,7 @@ __all__ = [
     "with_scale_matrix",
 ]
 
-_BASELINE_FIELDS = tuple(f.name for f in fields(BaselineState))
 _REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceState))
-
-
-def _take(b: BaselineState, index) -> BaselineState:
-    return BaselineState(*(getattr(b, f)[index] for f in _BASELINE_FIELDS))
 
 
 def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
@@ -290,39 +285,19 @@ class TransportTask:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
         base formation's nodes at steps k + j .. k + j + lookahead (j = 0 .. H).
 
-        A bounding-circle test on the baseline points (a node lies within ``a max |l_i|`` of
-        its baseline point, a box within its bounding radius of its centre) skips the envs
-        that no obstacle can reach; the others get the exact node-to-box signed distances.
+        One compiled pass (:func:`~.geometry.formation_detections`) on the baseline states of
+        the served steps and of the ``lookahead`` steps after them.
         """
         H, T, la = self.horizon, self.T, self.lookahead
-        R = len(sigma)
         ahead = np.arange(H + 1, H + 1 + la, dtype=float)[None, :, None] * (T * v_s)[
             :, None, None]
         sig_ext = np.minimum(sigma[:, 1:2, :] + ahead, end[:, None, None])  # (R, la, n)
+        extra = self.baselines.evaluate(sig_ext, rows)
         ob = self.obstacles
-        centre, half, yaw = ob.centre[rows], ob.half[rows], ob.yaw[rows]
-        a = self._tr_a[rows]
-        reach = a * self._base_radius[rows] + self._range[rows]  # (R,)
-        path = np.concatenate([b.pos[:, 1], self.baselines.position(sig_ext, rows)], axis=1)
-        limit = (reach[:, None] + ob.radius[rows]) ** 2  # (R, K)
-        cand = np.nonzero(any_point_near(path, centre, limit, valid))[0]
-        near = np.zeros((R, H + 1), dtype=bool)
-        if not len(cand):
-            return near
-        sub = np.arange(len(self._sigma))[rows][cand]
-        extra = self.baselines.evaluate(sig_ext[cand], sub)  # (C, la, n)
-        now = _take(b, (cand, 1))  # (C, H + 1, n)
-        both = BaselineState(*(np.concatenate([getattr(now, f), getattr(extra, f)], 1)
-                               for f in _BASELINE_FIELDS))
-        unshrunk = compose_nodes(both, self._base_off[sub][:, None], 0.0, 0.0,
-                                 a[cand][:, None, None], 0.0, 0.0, uniform=True).pos
-        d = signed_distance_to_boxes(unshrunk, centre[cand][:, None, None],
-                                     half[cand][:, None, None], yaw[cand][:, None, None])
-        close = (d <= self._range[sub][:, None, None, None]) & valid[cand][:, None, None, :]
-        hit = close.any(axis=(2, 3))  # (C, H + 1 + la)
-        for j in range(H + 1):
-            near[cand, j] = hit[:, j : j + la + 1].any(axis=1)
-        return near
+        return formation_detections(b.pos[:, 1], b.phi[:, 1], extra.pos, extra.phi,
+                                    self._base_off[rows], self._tr_a[rows], ob.centre[rows],
+                                    ob.half[rows], ob.yaw[rows], ob.radius[rows], valid,
+                                    self._range[rows], la)
 
     # ------------------------------------------------------------------------------------
     def advance(self, prev: BatchState, new: BatchState, actions: np.ndarray,
