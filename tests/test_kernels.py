@@ -234,3 +234,36 @@ def test_formation_detections_equal_predict_detections():
         want = predict_detections(vs, sigma[r], boxes, rng_det[r], T, H + 1, la)
         np.testing.assert_array_equal(got[r], want)
     assert got.any() and not got.all()
+
+
+@pytest.mark.parametrize("which_kind", ["sine", "polyline"])
+def test_served_references_equal_baseline_then_nodes(which_kind):
+    from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
+    from nmm_envs.task.baseline_batch import BaselineBatch
+    from nmm_envs.task.node_kernel import preview_nodes
+    from nmm_envs.task.reference_kernel import served_references
+
+    rng = np.random.default_rng(4)
+    R, H, n = 4, 3, 3
+    if which_kind == "sine":
+        items = [SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
+                              rng.uniform(1, 5, 2), sigma_end=20.0) for _ in range(R)]
+    else:
+        items = [PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (5, 2)), axis=0), speed=0.3,
+                                  blend_length=0.4) for _ in range(R)]
+    batch = BaselineBatch(items)
+    sigma = rng.uniform(0, 15, (R, 2, n))
+    sigma[0] = sigma[0, 0, 0]  # repeated sigmas (the reuse path)
+    step, end = rng.uniform(0.05, 0.2, R), np.full(R, 15.5)
+    rate, v_s = rng.uniform(0, 2, (R, 2, n)), step / 0.1
+    ee_off, base_off = rng.normal(size=(R, n, 2)), rng.normal(size=(R, n, 2))
+    scales, rates = rng.uniform(0.5, 1, (R, H + 1)), rng.normal(size=(R, H + 1))
+    sig, phi, nodes = served_references(*batch.compiled(), sigma, step, end, rate, v_s, ee_off,
+                                        base_off, scales, rates)
+    want_sig = np.minimum(sigma[:, :, None, :] + np.arange(H + 1)[None, None, :, None]
+                          * step[:, None, None, None], end[:, None, None, None])
+    np.testing.assert_array_equal(sig, want_sig)
+    b = batch.evaluate(want_sig)
+    np.testing.assert_array_equal(phi, b.phi)
+    want = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
+    np.testing.assert_allclose(nodes, want, rtol=1e-14, atol=1e-15)

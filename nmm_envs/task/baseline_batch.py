@@ -91,6 +91,13 @@ class BaselineBatch:
             out["theta"][i, c + 1 :] = p["theta"][0, -1]
         self._params = out
 
+    def compiled(self, rows=slice(None)):
+        """``(kind, which, params)`` of the compiled pass for the envs ``rows``, or None when
+        the baselines are not data (see :func:`~.baseline_kernel.baseline_states`)."""
+        if self._kind is None:
+            return None
+        return self._kind, self._which[rows], self._params
+
     def position(self, sigma: np.ndarray, rows=slice(None)) -> np.ndarray:
         """X_r0 (R, ..., 2) at ``sigma`` (R, ...) (env ``rows[r]``'s baseline), m."""
         s = np.asarray(sigma, dtype=float)

@@ -25,8 +25,8 @@ import numpy as np
 
 from .ramp_kernel import ramp_point
 
-__all__ = ["POLYLINE", "SINE", "baseline_states", "sine_terms", "tangent_rates",
-           "tangent_rates_array"]
+__all__ = ["POLYLINE", "SINE", "baseline_states", "kernel_args", "sine_terms", "state_point",
+           "tangent_rates", "tangent_rates_array"]
 
 SINE, POLYLINE = 0, 1
 """Kinds of compiled baselines (the first argument of :func:`baseline_states`)."""
@@ -98,38 +98,41 @@ def sine_terms(sigma, p):
     return out[0], out[1], out[2], out[3]
 
 
+@numba.njit(nogil=True, inline="always", error_model="numpy")
+def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta):  # pragma: no cover - compiled
+    """The baseline state at sigma ``x`` of parameter set ``e``: X_r0 (2), X' (2), X'' (2),
+    phi, phi', phi'' and ``|X'|^2`` (10 scalars)."""
+    if kind == SINE:
+        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine[e])
+        ang = math.atan2(b1, b0)
+    else:
+        a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
+        seg = 0
+        for k in range(cs.shape[1]):
+            seg += x >= cs[e, k]
+        ref = theta[e, seg]
+        diff = math.atan2(b1, b0) - ref + _PI
+        ang = ref + ((diff % _TWO_PI) - _PI)
+    ra, rb, sq = tangent_rates(b0, b1, c0, c1, e0, e1)
+    return a0, a1, b0, b1, c0, c1, ang, ra, rb, sq
+
+
 @numba.njit(nogil=True, error_model="numpy")
 def _states(kind, sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, phi, dphi,
             ddphi):  # pragma: no cover - compiled
     R, m = sig.shape
-    C = cs.shape[1]
     bad = 0
-    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = 0.0
+    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
     for r in range(R):
         e = which[r]
         last = math.nan
         for j in range(m):
             x = sig[r, j]
-            if x == last:  # the same sigma as the previous point (nodes in step): same state
-                pos[r, j, 0], pos[r, j, 1] = a0, a1
-                d1[r, j, 0], d1[r, j, 1] = b0, b1
-                d2[r, j, 0], d2[r, j, 1] = c0, c1
-                phi[r, j], dphi[r, j], ddphi[r, j] = ang, ra, rb
-                continue
-            last = x
-            if kind == SINE:
-                a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine[e])
-                ang = math.atan2(b1, b0)
-            else:
-                a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
-                seg = 0
-                for k in range(C):
-                    seg += x >= cs[e, k]
-                ref = theta[e, seg]
-                diff = math.atan2(b1, b0) - ref + _PI
-                ang = ref + ((diff % _TWO_PI) - _PI)
-            ra, rb, sq = tangent_rates(b0, b1, c0, c1, e0, e1)
-            bad += sq <= 1e-24
+            if x != last:  # a repeated sigma (nodes in step) keeps the previous point's state
+                last = x
+                a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
+                    kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
+                bad += sq <= 1e-24
             pos[r, j, 0], pos[r, j, 1] = a0, a1
             d1[r, j, 0], d1[r, j, 1] = b0, b1
             d2[r, j, 0], d2[r, j, 1] = c0, c1
@@ -139,6 +142,15 @@ def _states(kind, sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, p
 
 _NONE2 = np.zeros((1, 1))
 _NONE3 = np.zeros((1, 1, 2))
+
+
+def kernel_args(kind: int, params: dict) -> tuple:
+    """The parameter arrays of :func:`state_point` for ``params`` (see :func:`baseline_states`;
+    the other kind's arrays are dummies)."""
+    if kind == SINE:
+        return (params["sine"], _NONE2[0], _NONE2, _NONE2, _NONE2, _NONE2, _NONE3, _NONE2)
+    return (_NONE2, params["s0"], params["p0"], params["v0"], params["corners"],
+            params["widths"], params["dv"], params["theta"])
 
 
 def baseline_states(kind: int, sigma: np.ndarray, which: np.ndarray, params: dict):
@@ -166,13 +178,8 @@ def baseline_states(kind: int, sigma: np.ndarray, which: np.ndarray, params: dic
     m = flat.shape[1]
     pos, d1, d2 = np.empty((R, m, 2)), np.empty((R, m, 2)), np.empty((R, m, 2))
     phi, dphi, ddphi = np.empty((R, m)), np.empty((R, m)), np.empty((R, m))
-    if kind == SINE:
-        args = (params["sine"], _NONE2[0], _NONE2, _NONE2, _NONE2, _NONE2, _NONE3, _NONE2)
-    else:
-        args = (_NONE2, params["s0"], params["p0"], params["v0"], params["corners"],
-                params["widths"], params["dv"], params["theta"])
-    bad = _states(kind, flat, np.ascontiguousarray(which, np.int64), *args, pos, d1, d2, phi,
-                  dphi, ddphi)
+    bad = _states(kind, flat, np.ascontiguousarray(which, np.int64), *kernel_args(kind, params),
+                  pos, d1, d2, phi, dphi, ddphi)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     vec, sca = s.shape + (2,), s.shape

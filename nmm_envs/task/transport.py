@@ -45,7 +45,6 @@ import numpy as np
 
 from ..sim.batch_state import BatchState
 from ..sim.ideal_contacts import PaddedObstacles
-from .baseline import BaselineState
 from .baseline_batch import BaselineBatch
 from .geometry import formation_detections
 from .node_kernel import preview_nodes
@@ -63,6 +62,7 @@ from .outcome import (
     with_scale_matrix,
 )
 from .path_kernel import advance_sigmas
+from .reference_kernel import served_references
 from .scenario import Scenario
 from .score_kernel import step_terms
 from .virtual_structure import ReferenceState
@@ -81,6 +81,11 @@ __all__ = [
 ]
 
 _REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceState))
+
+
+def _steps(m: int, step: np.ndarray) -> np.ndarray:
+    """``j T v_s`` (R, m) for j = 0 .. m - 1 (``step`` (R,) = T v_s)."""
+    return np.arange(m, dtype=float)[None, :] * step[:, None]
 
 
 def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
@@ -252,12 +257,10 @@ class TransportTask:
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
         valid = self.obstacles.valid[rows]
-        step = np.arange(H + 1, dtype=float)[None, None, :, None] * (T * v_s)[:, None, None, None]
-        sig = np.minimum(sigma[:, :, None, :] + step, end[:, None, None, None])  # (R, 2, H+1, n)
-        b = self.baselines.evaluate(sig, rows)
+        step = T * v_s
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.any():
-            near = self._detect(rows, b, sigma, v_s, end, valid)
+            near = self._detect(rows, sigma, step, end, valid)
         counts = np.empty((R, H + 2), dtype=np.int64)
         counts[:, 0] = self.count[rows]
         L = self._tr_L[rows]
@@ -272,32 +275,40 @@ class TransportTask:
             1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
         )
         rates = np.diff(scales, axis=1) / T  # (R, H + 1)
-        nodes = preview_nodes(b, self._ee_off[rows], self._base_off[rows], self._rate[rows], v_s,
-                              end, scales[:, : H + 1], rates)
-        ee, base = (ReferenceState(b.sigma[:, k], *nodes[:, :, k], b.phi[:, k]) for k in (0, 1))
+        ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
+        compiled = self.baselines.compiled(rows)
+        if compiled is not None:
+            sig, phi, nodes = served_references(*compiled, sigma, step, end, rate, v_s, ee_off,
+                                                base_off, scales[:, : H + 1], rates)
+        else:
+            sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
+                             end[:, None, None, None])  # (R, 2, H + 1, n)
+            b = self.baselines.evaluate(sig, rows)
+            phi = b.phi
+            nodes = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales[:, : H + 1], rates)
+        ee, base = (ReferenceState(sig[:, k], *nodes[:, :, k], phi[:, k]) for k in (0, 1))
         cur, ahead = (slice(None), 0), (slice(None), slice(1, None))
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
                           sigma[:, 1].copy())
         return refs, near[:, 0]
 
-    def _detect(self, rows, b: BaselineState, sigma, v_s, end, valid) -> np.ndarray:
+    def _detect(self, rows, sigma, step, end, valid) -> np.ndarray:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
         base formation's nodes at steps k + j .. k + j + lookahead (j = 0 .. H).
 
-        One compiled pass (:func:`~.geometry.formation_detections`) on the baseline states of
-        the served steps and of the ``lookahead`` steps after them.
+        The baseline at the base nodes' sigmas of those steps, then one compiled pass
+        (:func:`~.geometry.formation_detections`).
         """
-        H, T, la = self.horizon, self.T, self.lookahead
-        ahead = np.arange(H + 1, H + 1 + la, dtype=float)[None, :, None] * (T * v_s)[
-            :, None, None]
-        sig_ext = np.minimum(sigma[:, 1:2, :] + ahead, end[:, None, None])  # (R, la, n)
-        extra = self.baselines.evaluate(sig_ext, rows)
+        H, la = self.horizon, self.lookahead
+        sig = np.minimum(sigma[:, 1, None, :] + _steps(H + 1 + la, step)[..., None],
+                         end[:, None, None])  # (R, H + 1 + la, n)
+        b = self.baselines.evaluate(sig, rows)
         ob = self.obstacles
-        return formation_detections(b.pos[:, 1], b.phi[:, 1], extra.pos, extra.phi,
-                                    self._base_off[rows], self._tr_a[rows], ob.centre[rows],
-                                    ob.half[rows], ob.yaw[rows], ob.radius[rows], valid,
-                                    self._range[rows], la)
+        return formation_detections(b.pos[:, : H + 1], b.phi[:, : H + 1], b.pos[:, H + 1:],
+                                    b.phi[:, H + 1:], self._base_off[rows], self._tr_a[rows],
+                                    ob.centre[rows], ob.half[rows], ob.yaw[rows],
+                                    ob.radius[rows], valid, self._range[rows], la)
 
     # ------------------------------------------------------------------------------------
     def advance(self, prev: BatchState, new: BatchState, actions: np.ndarray,

@@ -1,0 +1,104 @@
+"""A batch's served references in one compiled pass (numba): baseline state and eq. 23's nodes.
+
+For batches whose baselines are data (:mod:`.baseline_kernel`), every node of both structures
+(EE: rigid, base: uniformly scaled) at the current step and the H preview steps is computed
+point by point -- the preview sigma ``min(sigma + j T v_s, sigma_end)``, the baseline state
+there (:func:`~.baseline_kernel.state_point`) and the node formulas
+(:func:`~.node_kernel.node_point`) -- without intermediate baseline arrays. The rates are the
+ones :mod:`.transport` documents: the current row's actual sigma_dot, ``v_s`` in the preview
+rows below the end and 0 from there on; sigma_ddot and Yddot are 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .baseline_kernel import kernel_args, state_point
+from .node_kernel import node_point
+
+__all__ = ["served_references"]
+
+
+def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, base_off,
+                      scales, scale_rates):
+    """Sigmas, tangent angles and nodes of both structures now and H steps ahead.
+
+    Parameters
+    ----------
+    kind, which, params
+        The batch's compiled baselines (:func:`~.baseline_kernel.baseline_states`).
+    sigma, rate : ndarray (R, 2, n)
+        Path parameters of the EE (0) and base (1) nodes and their current rates (1/s).
+    step, end, v_s : ndarray (R,)
+        ``T v_s`` (sigma per step), ``sigma_end`` and ``v_s`` (1/s) of each env.
+    ee_off, base_off : ndarray (R, n, 2)
+        Node offsets, m.
+    scales, scale_rates : ndarray (R, H + 1)
+        The base formation's uniform scale and its rate (1/s) at each served step.
+
+    Returns
+    -------
+    sig, phi : ndarray (R, 2, H + 1, n)
+    nodes : ndarray (4, R, 2, H + 1, n, 2)
+        Position (m), velocity (m/s), acceleration (m/s^2) and dGamma/dsigma.
+
+    Raises
+    ------
+    ValueError
+        If a baseline's velocity vanishes at a served sigma.
+    """
+    f = np.ascontiguousarray
+    R, _, n = np.shape(sigma)
+    M = np.shape(scales)[1]
+    sig, phi = np.empty((R, 2, M, n)), np.empty((R, 2, M, n))
+    nodes = np.empty((4, R, 2, M, n, 2))
+    bad = _served(kind, f(which, np.int64), *kernel_args(kind, params), f(sigma, np.float64),
+                  f(step, np.float64), f(end, np.float64), f(rate, np.float64),
+                  f(v_s, np.float64), f(ee_off, np.float64), f(base_off, np.float64),
+                  f(scales, np.float64), f(scale_rates, np.float64), sig, phi, nodes)
+    if bad:
+        raise ValueError("baseline velocity vanishes: tangent angle undefined")
+    return sig, phi, nodes
+
+
+@numba.njit(nogil=True, error_model="numpy")
+def _served(kind, which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, rate, v_s,
+            ee_off, base_off, scales, srates, sig, phi, out):  # pragma: no cover - compiled
+    R, _, M, n = sig.shape
+    bad = 0
+    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
+    c = s = 0.0
+    for r in range(R):
+        e = which[r]
+        last = math.nan
+        for j in range(M):  # steps outer: equal EE and base sigmas share one state
+            for st in range(2):
+                off = ee_off if st == 0 else base_off
+                y, yd = (1.0, 0.0) if st == 0 else (scales[r, j], srates[r, j])
+                for i in range(n):
+                    x = min(sigma[r, st, i] + float(j) * step[r], end[r])
+                    if x != last:  # a repeated sigma keeps the previous point's state
+                        last = x
+                        a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
+                            kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
+                        bad += sq <= 1e-24
+                        # cos / sin of the tangent angle: the unit tangent (no trigonometry)
+                        norm = math.sqrt(sq)
+                        c, s = b0 / norm, b1 / norm
+                    if j == 0:
+                        v = rate[r, st, i]
+                    else:
+                        v = v_s[r] if x < end[r] else 0.0
+                    lx, ly = off[r, i, 0], off[r, i, 1]
+                    px, py, vx, vy, ax, ay, gx, gy = node_point(
+                        c, s, ra, rb, v, 0.0, y * lx, y * ly, yd * lx, yd * ly, 0.0, 0.0, a0, a1,
+                        b0, b1, c0, c1)
+                    sig[r, st, j, i], phi[r, st, j, i] = x, ang
+                    out[0, r, st, j, i, 0], out[0, r, st, j, i, 1] = px, py
+                    out[1, r, st, j, i, 0], out[1, r, st, j, i, 1] = vx, vy
+                    out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay
+                    out[3, r, st, j, i, 0], out[3, r, st, j, i, 1] = gx, gy
+    return bad
