@@ -220,7 +220,7 @@ def test_pybullet_batch_equals_singles(workers):
 
 
 def test_batched_detection_equals_the_single_structure_prediction():
-    """The task's detection (bounding-circle prefilter + exact distances) against
+    """The task's detection (one compiled pass with bounding circles) against
     ``geometry.predict_detections`` on every env of a procedural batch and Example B."""
     from nmm_envs.task.geometry import predict_detections
     from nmm_envs.task.virtual_structure import VirtualStructure
@@ -238,11 +238,7 @@ def test_batched_detection_equals_the_single_structure_prediction():
             ends = np.array([sc.sigma_end for sc in env.scenarios])
             # away from the end, where the task caps sigma and predict_detections does not
             task._sigma = rng.uniform(0, 0.8, (6, 2, env.n_agents)) * ends[:, None, None]
-            refs_b = task.baselines.evaluate(
-                np.minimum(task._sigma[:, :, None, :] + np.arange(task.horizon + 1)[
-                    None, None, :, None] * (task.T * task._v_s)[:, None, None, None],
-                    ends[:, None, None, None]))
-            near = task._detect(slice(None), refs_b, task._sigma, task._v_s, task._sigma_end,
+            near = task._detect(slice(None), task._sigma, task.T * task._v_s, task._sigma_end,
                                 task.obstacles.valid)
             for b, sc in enumerate(env.scenarios):
                 vs = VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s)
