@@ -130,7 +130,7 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     near = ((gap[..., 0] ** 2 + gap[..., 1] ** 2) < reach**2) & arm_mask.any(axis=1)[:, None]
     if near.any():
         psi = phi[..., None] + np.cumsum(arm, axis=-1)  # (R, n, k)
-        steps = w._link_lengths * np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        steps = w._link_lengths[:, None] * np.stack([np.cos(psi), np.sin(psi)], axis=-1)
         shoulder = base_pos[:, :, None]
         joints = np.concatenate([shoulder, shoulder + np.cumsum(steps, axis=2)], axis=2)
         starts = np.concatenate([joints[:, :, :-1], ee_pos[:, :, None]], axis=2)  # (R, n, k+1, 2)
