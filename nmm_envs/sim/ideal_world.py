@@ -81,9 +81,10 @@ from .batch_state import BatchState
 from .config import TeamInit, WorldConfig
 from .dynamics import NominalModel
 from .geometry2d import base_footprint
-from .heading import heading_step
+from .heading import heading_step, wrap_angles
 from .ideal_contacts import PaddedObstacles, batch_contacts
 from .reach import reach_flags
+from .readout_kernel import two_link_readout
 from .rigid_fit import fit_rigid_2d, rigid_velocity_2d, transform_points
 from .state import TeamState
 from .world import World, place_team
@@ -91,13 +92,6 @@ from .world import World, place_team
 __all__ = ["BatchIdealWorld", "IdealWorld", "heading_step"]
 
 _GRAVITY = 9.81
-_TWO_PI = 2.0 * math.pi
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi] (as atan2 gives them); values inside are returned as they are."""
-    out = math.pi - np.mod(math.pi - angle, _TWO_PI)
-    return np.where((angle > -math.pi) & (angle <= math.pi), angle, out)
 
 
 def _shared_key(cfg: WorldConfig) -> tuple:
@@ -217,7 +211,7 @@ class BatchIdealWorld:
             self.placements[b] = pl
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
             self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
-            self._heading[b] = _wrap(pl.heading.astype(float))
+            self._heading[b] = wrap_angles(pl.heading)
             if self.anchor:
                 self.grasp_points[b] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
             else:
@@ -266,9 +260,8 @@ class BatchIdealWorld:
             x_m - x_b, v_m - v_b, u_t - u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
         B, n = self.num_envs, self.n_robots
-        phi = heading_step(self._heading.ravel(), v_b.reshape(-1, 2), u_n.reshape(-1, 2), T,
-                           self._d, S)
-        self._heading = _wrap(phi).reshape(B, n)
+        self._heading = heading_step(self._heading.reshape(-1), v_b.reshape(-1, 2),
+                                     u_n.reshape(-1, 2), T, self._d, S, wrap=True).reshape(B, n)
         # exact double integrators
         half_T2 = T * T / 2.0
         new_x_m = x_m + v_m * T + u_t * half_T2
@@ -289,7 +282,7 @@ class BatchIdealWorld:
 
     def _check_breaks(self, out: dict) -> None:
         """Break the grasp of every intact env whose grasp force exceeds the limit."""
-        norm = np.linalg.norm(out["grasp_force"], axis=2)
+        norm = out["peak_grasp_force"]  # the grasp forces' norms
         breaking = self._intact & np.any(norm > self.config.grasp_force_limit, axis=1)
         if not breaking.any():
             return
@@ -303,6 +296,8 @@ class BatchIdealWorld:
     # -- read-out -----------------------------------------------------------------------------
     def _derive(self, rows) -> dict:
         """Everything read off the state, for the envs ``rows`` (slice or int array)."""
+        if self.model.k == 2:
+            return self._derive_two_link(rows)
         model, d = self.model, self._d
         phi = self._heading[rows]
         x_m, v_m = self._ee_pos[rows], self._ee_vel[rows]
@@ -315,17 +310,10 @@ class BatchIdealWorld:
         arm = model.inverse_kinematics(x_b.reshape(flat, 2), phi.ravel(), x_m.reshape(flat, 2),
                                        elbow=1.0)
         threshold = self.config.robot.singularity_threshold
-        flat_in = (axle.reshape(flat, 2), phi.ravel(), arm, x_b.reshape(flat, 2),
-                   v_b.reshape(flat, 2), v_m.reshape(flat, 2))
-        if model.k == 2:
-            # manipulability |det J_arm| = l1 l2 |sin q2| in closed form; theta_dot is only
-            # read out (no observation uses it), so it is computed when first asked for
-            manip = two_link.manipulability(arm[:, 1], *self.config.robot.link_lengths)
-            joint_vel = _Lazy(lambda: self._joint_rates(flat_in, manip < threshold)
-                              .reshape(R, n, -1))
-        else:
-            joint_vel, manip = self._model_rates(*flat_in)
-            joint_vel = joint_vel.reshape(R, n, -1)
+        joint_vel, manip = self._model_rates(axle.reshape(flat, 2), phi.ravel(), arm,
+                                             x_b.reshape(flat, 2), v_b.reshape(flat, 2),
+                                             v_m.reshape(flat, 2))
+        joint_vel = joint_vel.reshape(R, n, -1)
         singular = self._reach_flag[rows] | (manip < threshold).reshape(R, n) | self.out_of_reach[
             rows]
         # object and grasp (envs whose grasp broke keep their dropped object where it lies)
@@ -346,6 +334,36 @@ class BatchIdealWorld:
                     joint_vel=joint_vel, singular=singular, object_pose=pose,
                     object_vel=obj_vel, grasp_force=force, internal_force=internal,
                     peak_grasp_force=np.linalg.norm(force, axis=2), contacts=contacts)
+
+    def _derive_two_link(self, rows) -> dict:
+        """:meth:`_derive` for two-link arms: one compiled pass (:mod:`.readout_kernel`)."""
+        rp = self.config.robot
+        l1, l2 = rp.link_lengths
+        index = (np.arange(self.num_envs)[rows] if isinstance(rows, slice)
+                 else np.asarray(rows, dtype=np.int64))
+        out = two_link_readout(
+            index, self._heading, self._ee_pos, self._ee_vel, self._base_pos, self._base_vel,
+            self._reach_flag, self.out_of_reach, self._intact, self.grasp_points,
+            self._object_pose, self._weight_share, lookahead=self._d, l1=l1, l2=l2,
+            threshold=rp.singularity_threshold, stiffness=self.config.grasp_stiffness)
+        manip = out.pop("manipulability")
+        phi, x_m, x_b = self._heading[rows], self._ee_pos[rows], self._base_pos[rows]
+        v_b, v_m = self._base_vel[rows], self._ee_vel[rows]
+        axle, arm = out["axle_pos"], out["arm_angles"]
+        R, n = phi.shape
+        threshold = rp.singularity_threshold
+
+        def joint_vel():
+            # theta_dot is only read out (no observation uses it): computed when first asked
+            m = R * n
+            flat_in = (axle.reshape(m, 2), phi.reshape(m), arm.reshape(m, 2), x_b.reshape(m, 2),
+                       v_b.reshape(m, 2), v_m.reshape(m, 2))
+            return self._joint_rates(flat_in, manip.reshape(m) < threshold).reshape(R, n, -1)
+
+        out["joint_vel"] = _Lazy(joint_vel)
+        out["contacts"] = batch_contacts(self, rows, axle, phi, arm, x_m, x_b,
+                                         out["object_pose"], self._intact[rows])
+        return out
 
     def _store(self, rows, out: dict) -> None:
         self._object_pose = out["object_pose"] if isinstance(rows, slice) else _set_rows(

@@ -1,4 +1,4 @@
-"""The two-link planar arm in closed form: the one home of its formulas (vectorised numpy).
+"""The two-link planar arm in closed form: the one home of its formulas (numpy and numba).
 
 Conventions as in :mod:`nmm_envs.sim.robot`: link lengths ``l1, l2`` (m), joint angles
 ``q1`` (shoulder, relative to the base heading) and ``q2`` (elbow), rad; the arm Jacobian's
@@ -8,16 +8,19 @@ where it stays above a threshold is an interval of shoulder-to-EE distances. Use
 :meth:`~nmm_envs.sim.dynamics.NominalModel.inverse_kinematics` (its first two joints) and the
 ideal backend's joint-rate read-out. The PyBullet decoupling layer's scalar copy of the same
 2x2 solve (:mod:`nmm_envs.sim.fast_decoupling`) stays in plain floats for the 240 Hz hot path;
-the tests hold it to the generic model.
+the tests hold it to the generic model. The inverse kinematics is the compiled scalar
+:func:`ik_one`, which the numpy :func:`inverse_kinematics` loops over and the ideal backend's
+fused read-out (:mod:`nmm_envs.sim.readout_kernel`) calls directly.
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
-__all__ = ["inverse_kinematics", "joint_rates", "manipulability", "reach_interval"]
+__all__ = ["ik_one", "inverse_kinematics", "joint_rates", "manipulability", "reach_interval"]
 
 
 def manipulability(q2, l1: float, l2: float) -> np.ndarray:
@@ -43,13 +46,39 @@ def reach_interval(l1: float, l2: float, threshold: float) -> tuple[float, float
 def inverse_kinematics(x, y, l1: float, l2: float, elbow: float = 1.0):
     """Joint angles (q1, q2), each (...,), that put the tip at (x, y) in the arm's frame.
 
-    ``elbow`` = +1 or -1 picks the elbow side; targets out of reach are clamped (the arm
-    stretched, or folded, towards them). ``q1`` is wrapped to (-pi, pi].
+    ``x`` and ``y`` (m) broadcast against each other. ``elbow`` = +1 or -1 picks the elbow
+    side; targets out of reach are clamped (the arm stretched, or folded, towards them).
+    ``q1`` is in (-pi, pi]. Computed by :func:`ik_one` for each target.
     """
-    cos_q2 = np.clip((x * x + y * y - l1 * l1 - l2 * l2) / (2 * l1 * l2), -1.0, 1.0)
-    q2 = elbow * np.arccos(cos_q2)
-    q1 = np.arctan2(y, x) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
-    return np.arctan2(np.sin(q1), np.cos(q1)), q2
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    q1, q2 = np.empty(x.shape), np.empty(x.shape)
+    _ik_kernel(np.ascontiguousarray(x).reshape(-1), np.ascontiguousarray(y).reshape(-1),
+               float(l1), float(l2), float(elbow), q1.reshape(-1), q2.reshape(-1))
+    return q1, q2
+
+
+@numba.njit(nogil=True)
+def ik_one(x, y, l1, l2, elbow):  # pragma: no cover - compiled
+    """Inverse kinematics of one target (x, y) (m, arm frame): ``(q1, q2, sin q2)``, rad.
+
+    ``cos q2 = clip((x^2 + y^2 - l1^2 - l2^2) / (2 l1 l2), -1, 1)``, ``q2 = elbow acos(cos q2)``
+    and ``q1 = atan2(y, x) - atan2(l2 sin q2, l1 + l2 cos q2)``, evaluated as the argument of
+    ``(x + i y) conj(l1 + l2 cos q2 + i l2 sin q2)`` (so already in (-pi, pi]), with
+    ``sin q2 = elbow sqrt((1 - cos q2)(1 + cos q2))``.
+    """
+    c2 = (x * x + y * y - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    c2 = min(max(c2, -1.0), 1.0)
+    q2 = elbow * math.acos(c2)
+    s2 = elbow * math.sqrt((1.0 - c2) * (1.0 + c2))
+    ex, ey = l1 + l2 * c2, l2 * s2  # the tip in the frame of the first link
+    q1 = math.atan2(y * ex - x * ey, x * ex + y * ey)
+    return q1, q2, s2
+
+
+@numba.njit(nogil=True)
+def _ik_kernel(x, y, l1, l2, elbow, q1, q2):  # pragma: no cover - compiled
+    for i in range(x.shape[0]):
+        q1[i], q2[i], _ = ik_one(x[i], y[i], l1, l2, elbow)
 
 
 def joint_rates(heading, q, axle, base_pos, base_vel, ee_vel, l1, l2, lookahead, wheel_radius,
