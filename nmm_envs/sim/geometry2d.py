@@ -24,6 +24,9 @@ centres have a trailing axis of length 2, yaw and radii none). Touching (zero di
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from .robot import RobotParams
@@ -39,21 +42,6 @@ __all__ = [
 ]
 
 _SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
-
-
-def _axes(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit x and y axes, shape (..., 2), of frames rotated by ``yaw`` (...,)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c, s], axis=-1), np.stack([-s, c], axis=-1)
-
-
-def _to_local(points: np.ndarray, center: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """World points (..., 2) expressed in the frame at ``center`` rotated by ``yaw``."""
-    rel = np.asarray(points, dtype=float) - center
-    c, s = np.cos(yaw), np.sin(yaw)
-    x = c * rel[..., 0] + s * rel[..., 1]
-    y = -s * rel[..., 0] + c * rel[..., 1]
-    return np.stack([x, y], axis=-1)
 
 
 def rect_corners(center, half, yaw) -> np.ndarray:
@@ -78,12 +66,34 @@ def rect_corners(center, half, yaw) -> np.ndarray:
     return center[..., None, :] + np.stack([x, y], axis=-1)
 
 
+def _points(arr, lead: tuple) -> np.ndarray:
+    """Points (..., 2) broadcast to ``lead + (2,)``, as a C-contiguous (M, 2)."""
+    a = np.broadcast_to(np.asarray(arr, dtype=float), lead + (2,))
+    return np.ascontiguousarray(a).reshape(-1, 2)
+
+
+def _values(arr, lead: tuple) -> np.ndarray:
+    """Values (...,) broadcast to ``lead``, as a C-contiguous (M,)."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(arr, dtype=float), lead)).reshape(-1)
+
+
+def _lead(points=(), values=()) -> tuple:
+    """The broadcast leading shape of point arrays (..., 2) and value arrays (...)."""
+    return np.broadcast_shapes(*(np.shape(p)[:-1] for p in points),
+                               *(np.shape(v) for v in values))
+
+
+def _result(out: np.ndarray, lead: tuple):
+    out = out.reshape(lead)
+    return out[()] if out.ndim == 0 else out
+
+
 def rect_gap(center1, yaw1, half1, center2, yaw2, half2) -> np.ndarray:
     """Separating-axis gap (m) between oriented rectangles, broadcast over leading axes.
 
     The largest, over the four edge normals (two per rectangle), of the distance between the
     rectangles' projections: > 0 disjoint (and at least that far apart), < 0 overlapping
-    (by at most that depth along the best axis), 0 touching.
+    (by at most that depth along the best axis), 0 touching. Computed by :func:`rect_gap_one`.
 
     Parameters
     ----------
@@ -94,15 +104,11 @@ def rect_gap(center1, yaw1, half1, center2, yaw2, half2) -> np.ndarray:
     half1, half2 : array (..., 2)
         Half sizes (hx, hy), m.
     """
-    d = np.asarray(center2, float) - np.asarray(center1, float)
-    h1, h2 = np.asarray(half1, float), np.asarray(half2, float)
-    axes = [a for y in (yaw1, yaw2) for a in _axes(np.asarray(y, float))]
-    gaps = []
-    for a in axes:
-        p = [np.abs(a[..., 0] * v[..., 0] + a[..., 1] * v[..., 1]) for v in (d, *axes)]
-        gaps.append(p[0] - h1[..., 0] * p[1] - h1[..., 1] * p[2] - h2[..., 0] * p[3]
-                    - h2[..., 1] * p[4])
-    return np.max(gaps, axis=0)
+    lead = _lead((center1, half1, center2, half2), (yaw1, yaw2))
+    out = np.empty(math.prod(lead))
+    _rect_gap_kernel(_points(center1, lead), _values(yaw1, lead), _points(half1, lead),
+                     _points(center2, lead), _values(yaw2, lead), _points(half2, lead), out)
+    return _result(out, lead)
 
 
 def rects_overlap(center1, half1, yaw1, center2, half2, yaw2) -> np.ndarray:
@@ -128,28 +134,13 @@ def rects_overlap(center1, half1, yaw1, center2, half2, yaw2) -> np.ndarray:
     return rect_gap(center1, yaw1, half1, center2, yaw2, half2) < 0.0
 
 
-def _point_box_distance_local(p: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """Distance (>= 0) from local points (..., 2) to the axis-aligned box [-half, half]."""
-    q = np.maximum(np.abs(p) - half, 0.0)
-    return np.hypot(q[..., 0], q[..., 1])
-
-
 def point_rect_distance(points, center, half, yaw) -> np.ndarray:
     """Euclidean distance (m, >= 0; zero inside) from points (..., 2) to oriented rectangles."""
-    local = _to_local(points, np.asarray(center, dtype=float), np.asarray(yaw, dtype=float))
-    return _point_box_distance_local(local, np.asarray(half, dtype=float))
-
-
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points p to segments a-b (broadcast, trailing axis 2)."""
-    ab = b - a
-    ap = p - a
-    den = ab[..., 0] ** 2 + ab[..., 1] ** 2
-    num = ap[..., 0] * ab[..., 0] + ap[..., 1] * ab[..., 1]
-    num, den = np.broadcast_arrays(num, den)
-    t = np.clip(np.divide(num, den, out=np.zeros(num.shape), where=den > 0), 0.0, 1.0)
-    diff = ap - t[..., None] * ab
-    return np.hypot(diff[..., 0], diff[..., 1])
+    lead = _lead((points, center, half), (yaw,))
+    out = np.empty(math.prod(lead))
+    _point_rect_kernel(_points(points, lead), _points(center, lead), _points(half, lead),
+                       _values(yaw, lead), out)
+    return _result(out, lead)
 
 
 def segment_rect_distance(start, end, center, half, yaw) -> np.ndarray:
@@ -159,7 +150,7 @@ def segment_rect_distance(start, end, center, half, yaw) -> np.ndarray:
     segment's normal); otherwise the smallest of the segment endpoints' distances to the
     rectangle and the rectangle corners' distances to the segment (for two disjoint convex sets
     in the plane the closest pair always involves a vertex of one of them). A zero-length
-    segment is a point.
+    segment is a point. Computed by :func:`segment_rect_distance_one`.
 
     Parameters
     ----------
@@ -172,23 +163,11 @@ def segment_rect_distance(start, end, center, half, yaw) -> np.ndarray:
     -------
     ndarray, shape (...)
     """
-    center = np.asarray(center, dtype=float)
-    half = np.asarray(half, dtype=float)
-    yaw = np.asarray(yaw, dtype=float)
-    a = _to_local(start, center, yaw)
-    b = _to_local(end, center, yaw)
-    a, b = np.broadcast_arrays(a, b)
-    half_b = np.broadcast_to(half, a.shape)
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    on_axes = np.all((lo <= half_b) & (hi >= -half_b), axis=-1)
-    nx, ny = a[..., 1] - b[..., 1], b[..., 0] - a[..., 0]  # normal to the segment (unnormalised)
-    reach = half_b[..., 0] * np.abs(nx) + half_b[..., 1] * np.abs(ny)
-    on_normal = np.abs(nx * a[..., 0] + ny * a[..., 1]) <= reach
-    hit = on_axes & on_normal
-    d_end = np.minimum(_point_box_distance_local(a, half_b), _point_box_distance_local(b, half_b))
-    corners = _SIGNS * half_b[..., None, :]  # (..., 4, 2)
-    d_corner = _point_segment_distance(corners, a[..., None, :], b[..., None, :]).min(axis=-1)
-    return np.where(hit, 0.0, np.minimum(d_end, d_corner))
+    lead = _lead((start, end, center, half), (yaw,))
+    out = np.empty(math.prod(lead))
+    _segment_rect_kernel(_points(start, lead), _points(end, lead), _points(center, lead),
+                         _points(half, lead), _values(yaw, lead), out)
+    return _result(out, lead)
 
 
 def capsules_overlap_rects(start, end, radius, center, half, yaw) -> np.ndarray:
@@ -198,6 +177,95 @@ def capsules_overlap_rects(start, end, radius, center, half, yaw) -> np.ndarray:
     ``start == end``. Shapes broadcast as in :func:`segment_rect_distance`; ``radius`` (...,).
     """
     return segment_rect_distance(start, end, center, half, yaw) < np.asarray(radius, dtype=float)
+
+
+# -- the compiled single-shape routines (the one home of the formulas) -----------------------
+@numba.njit(nogil=True)
+def rect_gap_one(c1x, c1y, cos1, sin1, h1x, h1y, c2x, c2y, cos2, sin2, h2x, h2y
+                 ):  # pragma: no cover - compiled
+    """:func:`rect_gap` of two rectangles given by centre, ``cos``/``sin`` of the yaw and half
+    sizes (m): the largest over the four edge normals ``a`` of
+    ``|a.d| - h1x |a.x1| - h1y |a.y1| - h2x |a.x2| - h2y |a.y2|`` (``d = c2 - c1``; x, y the
+    rectangles' unit axes)."""
+    dx, dy = c2x - c1x, c2y - c1y
+    gap = -math.inf
+    for m in range(4):
+        if m == 0:
+            ax, ay = cos1, sin1
+        elif m == 1:
+            ax, ay = -sin1, cos1
+        elif m == 2:
+            ax, ay = cos2, sin2
+        else:
+            ax, ay = -sin2, cos2
+        g = (abs(ax * dx + ay * dy) - h1x * abs(ax * cos1 + ay * sin1)
+             - h1y * abs(ax * -sin1 + ay * cos1) - h2x * abs(ax * cos2 + ay * sin2)
+             - h2y * abs(ax * -sin2 + ay * cos2))
+        if g > gap or g != g:  # NaN propagates, as in np.max
+            gap = g
+    return gap
+
+
+@numba.njit(nogil=True)
+def _point_box_distance(px, py, hx, hy):  # pragma: no cover - compiled
+    """Distance (>= 0) from the local point (px, py) to the box [-h, h]."""
+    return math.hypot(max(abs(px) - hx, 0.0), max(abs(py) - hy, 0.0))
+
+
+@numba.njit(nogil=True)
+def _point_segment_distance(px, py, ax, ay, bx, by):  # pragma: no cover - compiled
+    """Distance from the point p to the segment a-b."""
+    abx, aby = bx - ax, by - ay
+    apx, apy = px - ax, py - ay
+    den = abx * abx + aby * aby
+    t = (apx * abx + apy * aby) / den if den > 0 else 0.0
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(apx - t * abx, apy - t * aby)
+
+
+@numba.njit(nogil=True)
+def segment_rect_distance_one(sx, sy, ex, ey, cx, cy, cos, sin, hx, hy
+                              ):  # pragma: no cover - compiled
+    """:func:`segment_rect_distance` of the segment s-e and the rectangle given by centre,
+    ``cos``/``sin`` of its yaw and half sizes (m)."""
+    rx, ry = sx - cx, sy - cy
+    ax, ay = cos * rx + sin * ry, -sin * rx + cos * ry  # the segment in the rectangle's frame
+    rx, ry = ex - cx, ey - cy
+    bx, by = cos * rx + sin * ry, -sin * rx + cos * ry
+    on_axes = (min(ax, bx) <= hx and max(ax, bx) >= -hx
+               and min(ay, by) <= hy and max(ay, by) >= -hy)
+    nx, ny = ay - by, bx - ax  # normal to the segment (unnormalised)
+    if on_axes and abs(nx * ax + ny * ay) <= hx * abs(nx) + hy * abs(ny):
+        return 0.0
+    dist = min(_point_box_distance(ax, ay, hx, hy), _point_box_distance(bx, by, hx, hy))
+    for k in range(4):  # the corners, counter-clockwise from (+hx, +hy)
+        qx = hx if k == 0 or k == 3 else -hx
+        qy = hy if k < 2 else -hy
+        dist = min(dist, _point_segment_distance(qx, qy, ax, ay, bx, by))
+    return dist
+
+
+@numba.njit(nogil=True)
+def _rect_gap_kernel(c1, y1, h1, c2, y2, h2, out):  # pragma: no cover - compiled
+    for m in range(out.shape[0]):
+        out[m] = rect_gap_one(c1[m, 0], c1[m, 1], math.cos(y1[m]), math.sin(y1[m]), h1[m, 0],
+                              h1[m, 1], c2[m, 0], c2[m, 1], math.cos(y2[m]), math.sin(y2[m]),
+                              h2[m, 0], h2[m, 1])
+
+
+@numba.njit(nogil=True)
+def _point_rect_kernel(p, c, h, yaw, out):  # pragma: no cover - compiled
+    for m in range(out.shape[0]):
+        cs, sn = math.cos(yaw[m]), math.sin(yaw[m])
+        rx, ry = p[m, 0] - c[m, 0], p[m, 1] - c[m, 1]
+        out[m] = _point_box_distance(cs * rx + sn * ry, -sn * rx + cs * ry, h[m, 0], h[m, 1])
+
+
+@numba.njit(nogil=True)
+def _segment_rect_kernel(s, e, c, h, yaw, out):  # pragma: no cover - compiled
+    for m in range(out.shape[0]):
+        out[m] = segment_rect_distance_one(s[m, 0], s[m, 1], e[m, 0], e[m, 1], c[m, 0], c[m, 1],
+                                           math.cos(yaw[m]), math.sin(yaw[m]), h[m, 0], h[m, 1])
 
 
 def base_footprint(robot: RobotParams) -> tuple[np.ndarray, np.ndarray]:

@@ -4,18 +4,21 @@ The ideal backend has no physics engine: its contacts come from the planar tests
 :mod:`nmm_envs.sim.geometry2d` on the state at the end of the period. This module owns the
 per-env obstacle arrays (:class:`PaddedObstacles`: every env's boxes padded to a common count
 K with a validity mask, so envs with different obstacle fields share one array) and the batched
-test :func:`batch_contacts`, with a bounding-circle broad phase before the exact tests.
+test :func:`batch_contacts`, one compiled loop (numba) with a bounding-circle broad phase before
+the exact tests (:func:`~nmm_envs.sim.geometry2d.rect_gap_one`,
+:func:`~nmm_envs.sim.geometry2d.segment_rect_distance_one`).
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from .batch_state import BatchContacts
 from .config import BoxObstacle
-from .geometry2d import capsules_overlap_rects, rects_overlap
+from .geometry2d import rect_gap_one, segment_rect_distance_one
 
 __all__ = ["PaddedObstacles", "batch_contacts"]
 
@@ -85,90 +88,123 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     rows : slice or ndarray of int
         Which envs (R of them) the state arrays below belong to.
     axle, ee_pos, base_pos : ndarray (R, n, 2)
+        m.
     phi : ndarray (R, n)
+        Headings, rad.
     arm : ndarray (R, n, k)
+        Arm angles, rad.
     obj_pose : ndarray (R, 3)
+        m, m, rad.
     intact : ndarray (R,) of bool
     """
     R, n = phi.shape
-    cos, sin = np.cos(phi), np.sin(phi)
-    fc, half, r_fp = w._fp_center, w._fp_half, w._fp_radius
-    centers = np.empty((R, n, 2))
-    centers[..., 0] = axle[..., 0] + cos * fc[0] - sin * fc[1]
-    centers[..., 1] = axle[..., 1] + sin * fc[0] + cos * fc[1]
-    zeros = np.zeros((R, n), dtype=bool)
-    base_base = zeros
-    if n > 1:
-        gap = centers[:, :, None] - centers[:, None, :]
-        near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (2.0 * r_fp) ** 2
-        near[:, np.arange(n), np.arange(n)] = False
-        if near.any():  # the exact test only on the pairs whose bounding circles meet
-            e, i, j = np.nonzero(near)
-            bb = rects_overlap(centers[e, i], half, phi[e, i], centers[e, j], half, phi[e, j])
-            base_base = np.zeros((R, n), dtype=bool)
-            base_base[e[bb], i[bb]] = True
+    index = (np.arange(w.num_envs)[rows] if isinstance(rows, slice)
+             else np.asarray(rows, dtype=np.int64))
     ob = w.obstacles
-    if ob.K == 0:
-        return _contacts(zeros, base_base, zeros, np.zeros(R, dtype=bool))
-    oc, oh, oy, r_obs = ob.centre[rows], ob.half[rows], ob.yaw[rows], ob.radius[rows]
-    # bases
-    base_obstacle = zeros
-    gap = centers[:, :, None] - oc[:, None]
-    near = (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (r_fp + r_obs[:, None]) ** 2  # (R, n, K)
-    if near.any():
-        e, i, j = np.nonzero(near)
-        hit = rects_overlap(centers[e, i], half, phi[e, i], oc[e, j], oh[e, j], oy[e, j])
-        base_obstacle = np.zeros((R, n), dtype=bool)
-        base_obstacle[e[hit], i[hit]] = True
-    # arm: joints from the shoulder (X_b) out; the EE disc sits on X_m
-    arm_obstacle = zeros
-    arm_mask = w._arm_mask[rows]  # (R, k+1, K)
-    rel = ee_pos - base_pos
-    arm_r = np.maximum(np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2), w._max_reach)
-    gap = base_pos[:, :, None] - oc[:, None]
-    reach = arm_r[..., None] + w._arm_radii.max() + r_obs[:, None]
-    near = ((gap[..., 0] ** 2 + gap[..., 1] ** 2) < reach**2) & arm_mask.any(axis=1)[:, None]
-    if near.any():
-        psi = phi[..., None] + np.cumsum(arm, axis=-1)  # (R, n, k)
-        steps = w._link_lengths[:, None] * np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-        shoulder = base_pos[:, :, None]
-        joints = np.concatenate([shoulder, shoulder + np.cumsum(steps, axis=2)], axis=2)
-        starts = np.concatenate([joints[:, :, :-1], ee_pos[:, :, None]], axis=2)  # (R, n, k+1, 2)
-        ends = np.concatenate([joints[:, :, 1:], ee_pos[:, :, None]], axis=2)
-        hit = capsules_overlap_rects(
-            starts[..., None, :],
-            ends[..., None, :],
-            w._arm_radii[:, None],
-            oc[:, None, None],
-            oh[:, None, None],
-            oy[:, None, None],
-        )  # (R, n, k+1, K)
-        arm_obstacle = np.any(hit & arm_mask[:, None] & near[:, :, None], axis=(2, 3))
-    # object: its box at its pose, against the obstacles taller than its underside (all, once
-    # dropped)
-    bc, bh = w._obj_box_center[rows], w._obj_box_half[rows]
-    c, s = np.cos(obj_pose[:, 2]), np.sin(obj_pose[:, 2])
-    oc_obj = np.stack(
-        [
-            obj_pose[:, 0] + c * bc[:, 0] - s * bc[:, 1],
-            obj_pose[:, 1] + s * bc[:, 0] + c * bc[:, 1],
-        ],
-        axis=-1,
-    )
-    mask = np.where(intact[:, None], w._object_mask[rows], ob.valid[rows])
-    gap = oc - oc_obj[:, None]
-    near = mask & (
-        (gap[..., 0] ** 2 + gap[..., 1] ** 2) < (w._obj_radius[rows][:, None] + r_obs) ** 2
-    )
+    base_obstacle = np.zeros((R, n), dtype=bool)
+    base_base = np.zeros((R, n), dtype=bool)
+    arm_obstacle = np.zeros((R, n), dtype=bool)
     object_obstacle = np.zeros(R, dtype=bool)
-    if near.any():
-        e, j = np.nonzero(near)
-        hit = rects_overlap(oc_obj[e], bh[e], obj_pose[e, 2], oc[e, j], oh[e, j], oy[e, j])
-        object_obstacle[e[hit]] = True
-    return _contacts(base_obstacle, base_base, arm_obstacle, object_obstacle)
-
-
-def _contacts(base_obstacle, base_base, arm_obstacle, object_obstacle) -> BatchContacts:
-    any_ = base_obstacle.any(axis=1) | base_base.any(axis=1) | arm_obstacle.any(axis=1)
-    substeps = (any_ | object_obstacle).astype(np.int64)
+    substeps = np.zeros(R, dtype=np.int64)
+    f = np.ascontiguousarray
+    _kernel(index, f(axle, float), f(phi, float), f(arm, float), f(ee_pos, float),
+            f(base_pos, float), f(obj_pose, float), f(intact, np.bool_), w._fp_center,
+            w._fp_half, float(w._fp_radius), w._link_lengths, w._arm_radii,
+            float(w._max_reach), w._obj_box_center, w._obj_box_half, w._obj_radius,
+            w._arm_mask, w._object_mask, ob.centre, ob.half, ob.yaw, ob.radius, ob.valid,
+            base_obstacle, base_base, arm_obstacle, object_obstacle, substeps)
     return BatchContacts(base_obstacle, base_base, arm_obstacle, object_obstacle, substeps)
+
+
+@numba.njit(nogil=True)
+def _kernel(rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact, fc, fh, r_fp, lengths,
+            radii, max_reach, box_c, box_h, obj_r, arm_mask, obj_mask, oc, oh, oy, o_r, valid,
+            base_obstacle, base_base, arm_obstacle, object_obstacle, substeps
+            ):  # pragma: no cover - compiled
+    R, n = phi.shape
+    k, K = arm.shape[2], oc.shape[1]
+    cs, sn = np.empty(n), np.empty(n)
+    cx, cy = np.empty(n), np.empty(n)  # footprint centres
+    jx, jy = np.empty(k + 2), np.empty(k + 2)  # the arm's part endpoints: joints, then the EE
+    ocs, osn = np.empty(K), np.empty(K)
+    part_max = 0.0
+    for p in range(k + 1):
+        part_max = max(part_max, radii[p])
+    near_bb = (2.0 * r_fp) ** 2
+    for r in range(R):
+        b = rows[r]
+        for i in range(n):
+            c, s = math.cos(phi[r, i]), math.sin(phi[r, i])
+            cs[i], sn[i] = c, s
+            cx[i] = axle[r, i, 0] + c * fc[0] - s * fc[1]
+            cy[i] = axle[r, i, 1] + s * fc[0] + c * fc[1]
+        for j in range(K):
+            ocs[j], osn[j] = math.cos(oy[b, j]), math.sin(oy[b, j])
+        contact = False
+        for i in range(n):
+            hit = False
+            for j in range(n):  # the other bases (bounding circles first)
+                gx, gy = cx[i] - cx[j], cy[i] - cy[j]
+                if j != i and gx * gx + gy * gy < near_bb and rect_gap_one(
+                        cx[i], cy[i], cs[i], sn[i], fh[0], fh[1],
+                        cx[j], cy[j], cs[j], sn[j], fh[0], fh[1]) < 0.0:
+                    hit = True
+                    break
+            base_base[r, i] = hit
+            hit = False
+            for j in range(K):  # the obstacles (padding slots lie far away)
+                gx, gy = cx[i] - oc[b, j, 0], cy[i] - oc[b, j, 1]
+                if gx * gx + gy * gy < (r_fp + o_r[b, j]) ** 2 and rect_gap_one(
+                        cx[i], cy[i], cs[i], sn[i], fh[0], fh[1], oc[b, j, 0], oc[b, j, 1],
+                        ocs[j], osn[j], oh[b, j, 0], oh[b, j, 1]) < 0.0:
+                    hit = True
+                    break
+            base_obstacle[r, i] = hit
+            # arm: capsules shoulder -> joints -> tip, and the EE disc on X_m
+            hit = False
+            if K > 0:
+                rx, ry = ee_pos[r, i, 0] - base_pos[r, i, 0], ee_pos[r, i, 1] - base_pos[r, i, 1]
+                reach = max(math.sqrt(rx * rx + ry * ry), max_reach) + part_max
+                jx[0], jy[0] = base_pos[r, i, 0], base_pos[r, i, 1]
+                psum = sx = sy = 0.0
+                for m in range(k):
+                    psum += arm[r, i, m]
+                    psi = phi[r, i] + psum
+                    sx += lengths[m] * math.cos(psi)
+                    sy += lengths[m] * math.sin(psi)
+                    jx[m + 1], jy[m + 1] = base_pos[r, i, 0] + sx, base_pos[r, i, 1] + sy
+                jx[k + 1], jy[k + 1] = ee_pos[r, i, 0], ee_pos[r, i, 1]
+                for j in range(K):
+                    gx, gy = base_pos[r, i, 0] - oc[b, j, 0], base_pos[r, i, 1] - oc[b, j, 1]
+                    if not gx * gx + gy * gy < (reach + o_r[b, j]) ** 2:
+                        continue
+                    for p in range(k + 1):
+                        if not arm_mask[b, p, j]:
+                            continue
+                        # link p: joint p -> joint p + 1; part k: the EE disc (a point)
+                        a, e = (p, p + 1) if p < k else (k + 1, k + 1)
+                        if segment_rect_distance_one(
+                                jx[a], jy[a], jx[e], jy[e], oc[b, j, 0], oc[b, j, 1], ocs[j],
+                                osn[j], oh[b, j, 0], oh[b, j, 1]) < radii[p]:
+                            hit = True
+                            break
+                    if hit:
+                        break
+            arm_obstacle[r, i] = hit
+            contact = contact or base_base[r, i] or base_obstacle[r, i] or hit
+        # the object's box at its pose: against the obstacles taller than its underside while
+        # held, against every obstacle once dropped
+        c, s = math.cos(obj_pose[r, 2]), math.sin(obj_pose[r, 2])
+        ox = obj_pose[r, 0] + c * box_c[b, 0] - s * box_c[b, 1]
+        oy_ = obj_pose[r, 1] + s * box_c[b, 0] + c * box_c[b, 1]
+        hit = False
+        for j in range(K):
+            use = obj_mask[b, j] if intact[r] else valid[b, j]
+            gx, gy = oc[b, j, 0] - ox, oc[b, j, 1] - oy_
+            if use and gx * gx + gy * gy < (obj_r[b] + o_r[b, j]) ** 2 and rect_gap_one(
+                    ox, oy_, c, s, box_h[b, 0], box_h[b, 1], oc[b, j, 0], oc[b, j, 1], ocs[j],
+                    osn[j], oh[b, j, 0], oh[b, j, 1]) < 0.0:
+                hit = True
+                break
+        object_obstacle[r] = hit
+        substeps[r] = 1 if contact or hit else 0
