@@ -49,21 +49,39 @@ def reach_flags(rel0, rel_vel, rel_acc, dist_pos, samples, reach_sq, max_reach_s
 def _kernel(rel0, rel_vel, rel_acc, dist, samples, lo, hi, top, flag, out
             ):  # pragma: no cover - compiled
     B, n = rel0.shape[0], rel0.shape[1]
-    live = dist.shape[0] > 0
+    N = B * n
+    # the samples are the outer loop and the robots the inner one (vectorised, on copies in
+    # structure-of-arrays form): the smallest and largest squared distance of every robot over
+    # the samples decide both flags
+    px, py, vx, vy = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    ax, ay = np.empty(N), np.empty(N)
     for b in range(B):
         for i in range(n):
-            f = False
-            o = False
-            for j in range(samples.shape[0]):
-                s = samples[j]
-                h = s * s / 2.0
-                x = rel0[b, i, 0] + rel_vel[b, i, 0] * s + rel_acc[b, i, 0] * h
-                y = rel0[b, i, 1] + rel_vel[b, i, 1] * s + rel_acc[b, i, 1] * h
-                if live:
-                    x += dist[j, b, 0]
-                    y += dist[j, b, 1]
-                d2 = x * x + y * y
-                f = f or d2 < lo or d2 > hi
-                o = o or d2 > top
-            flag[b, i] = f
-            out[b, i] = o
+            m = b * n + i
+            px[m], py[m] = rel0[b, i, 0], rel0[b, i, 1]
+            vx[m], vy[m] = rel_vel[b, i, 0], rel_vel[b, i, 1]
+            ax[m], ay[m] = rel_acc[b, i, 0], rel_acc[b, i, 1]
+    smallest, largest = np.full(N, np.inf), np.full(N, -np.inf)
+    live = dist.shape[0] > 0
+    dx, dy = np.zeros(N), np.zeros(N)
+    for j in range(samples.shape[0]):
+        s = samples[j]
+        h = s * s / 2.0
+        if live:  # the disturbance's offset of every robot's env at this sample
+            for b in range(B):
+                for i in range(n):
+                    dx[b * n + i], dy[b * n + i] = dist[j, b, 0], dist[j, b, 1]
+        for m in range(N):
+            x = px[m] + vx[m] * s + ax[m] * h
+            y = py[m] + vy[m] * s + ay[m] * h
+            if live:
+                x += dx[m]
+                y += dy[m]
+            d2 = x * x + y * y
+            smallest[m] = d2 if d2 < smallest[m] else smallest[m]
+            largest[m] = d2 if d2 > largest[m] else largest[m]
+    for b in range(B):
+        for i in range(n):
+            m = b * n + i
+            flag[b, i] = smallest[m] < lo or largest[m] > hi
+            out[b, i] = largest[m] > top
