@@ -1,7 +1,7 @@
 """The state read-out of a batch of B teams (leading env axis), and its conversions.
 
 :class:`BatchState` holds the fields of :class:`~nmm_envs.sim.state.TeamState` with a leading
-env axis: B envs of n robots each. The ideal backend produces it directly (one numpy pass for
+env axis: B envs of n robots each. The ideal backend produces it directly (one pass over
 all envs); the PyBullet backend stacks its worlds' ``TeamState`` (:meth:`BatchState.stack`).
 The task layer consumes only this type. Arrays are fresh every step and read-only.
 """

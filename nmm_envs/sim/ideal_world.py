@@ -65,9 +65,11 @@ The model is deterministic: identical commands give bitwise-identical trajectori
 
 Batches: :class:`BatchIdealWorld` is the implementation. It advances B teams (one scenario
 family: same robots, team size, control period and disturbance; per-env obstacles, grasp
-points and start states) in one numpy pass, each env with its own clock, and re-places single
-envs on :meth:`BatchIdealWorld.reset_envs` (auto-reset). :class:`IdealWorld` is its
-batch-of-1 view with the :class:`~nmm_envs.sim.world.World` interface.
+points and start states) in one pass over all envs (compiled loops: :mod:`.reach`,
+:mod:`.heading`, :mod:`.readout_kernel`, :mod:`.ideal_contacts`), each env with its own clock,
+and re-places single envs on :meth:`BatchIdealWorld.reset_envs` (auto-reset).
+:class:`IdealWorld` is its batch-of-1 view with the :class:`~nmm_envs.sim.world.World`
+interface.
 """
 
 from __future__ import annotations
@@ -76,16 +78,15 @@ import math
 
 import numpy as np
 
-from . import two_link
 from .batch_state import BatchState
 from .config import TeamInit, WorldConfig
 from .dynamics import NominalModel
 from .geometry2d import base_footprint
 from .heading import heading_step, wrap_angles
-from .ideal_contacts import PaddedObstacles, batch_contacts
+from .ideal_contacts import PaddedObstacles
 from .reach import reach_flags
-from .readout_kernel import two_link_readout
-from .rigid_fit import fit_rigid_2d, rigid_velocity_2d, transform_points
+from .readout_kernel import Lazy, derive
+from .rigid_fit import transform_points
 from .state import TeamState
 from .world import World, place_team
 
@@ -254,8 +255,9 @@ class BatchIdealWorld:
         live = dist_pos = None
         if dist_model is not None:
             live = (t0 + T > dist_model.t_start) & (t0 < dist_model.t_end)
-            if live.any():
-                dist_pos = dist_model.integrals(t0[None, :], s[:, None])[1]  # (S, B, 2)
+            if live.any():  # once per distinct env time (envs stepped together share theirs)
+                t_u, env_t = np.unique(t0, return_inverse=True)
+                dist_pos = dist_model.integrals(t_u[None, :], s[:, None])[1][:, env_t]
         self._reach_flag, self.out_of_reach = reach_flags(
             x_m - x_b, v_m - v_b, u_t - u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
@@ -266,8 +268,9 @@ class BatchIdealWorld:
         half_T2 = T * T / 2.0
         new_x_m = x_m + v_m * T + u_t * half_T2
         new_v_m = v_m + u_t * T
-        if live is not None and live.any():
-            dv, dx = dist_model.integrals(t0, T)
+        if dist_pos is not None:
+            dv, dx = dist_model.integrals(t_u, T)
+            dv, dx = dv[env_t], dx[env_t]
             new_x_m = new_x_m + dx[:, None, :]
             new_v_m = new_v_m + dv[:, None, :]
         self._ee_pos, self._ee_vel = new_x_m, new_v_m
@@ -296,74 +299,7 @@ class BatchIdealWorld:
     # -- read-out -----------------------------------------------------------------------------
     def _derive(self, rows) -> dict:
         """Everything read off the state, for the envs ``rows`` (slice or int array)."""
-        if self.model.k == 2:
-            return self._derive_two_link(rows)
-        model, d = self.model, self._d
-        phi = self._heading[rows]
-        x_m, v_m = self._ee_pos[rows], self._ee_vel[rows]
-        x_b, v_b = self._base_pos[rows], self._base_vel[rows]
-        R, n = phi.shape
-        cos, sin = np.cos(phi), np.sin(phi)
-        axle = x_b - d * np.stack([cos, sin], axis=-1)
-        yaw_rate = (-sin * v_b[..., 0] + cos * v_b[..., 1]) / d
-        flat = R * n
-        arm = model.inverse_kinematics(x_b.reshape(flat, 2), phi.ravel(), x_m.reshape(flat, 2),
-                                       elbow=1.0)
-        threshold = self.config.robot.singularity_threshold
-        joint_vel, manip = self._model_rates(axle.reshape(flat, 2), phi.ravel(), arm,
-                                             x_b.reshape(flat, 2), v_b.reshape(flat, 2),
-                                             v_m.reshape(flat, 2))
-        joint_vel = joint_vel.reshape(R, n, -1)
-        singular = self._reach_flag[rows] | (manip < threshold).reshape(R, n) | self.out_of_reach[
-            rows]
-        # object and grasp (envs whose grasp broke keep their dropped object where it lies)
-        intact = self._intact[rows]
-        gp = self.grasp_points[rows]
-        pose = np.where(intact[:, None], fit_rigid_2d(gp, x_m), self._object_pose[rows])
-        planar = self.config.grasp_stiffness * (transform_points(pose, gp) - x_m)
-        keep = intact[:, None, None]
-        force = np.empty((R, n, 3))
-        force[..., :2] = planar
-        force[..., 2] = -self._weight_share[rows][:, None]
-        force = np.where(keep, force, 0.0)
-        internal = np.where(keep, planar - planar.mean(axis=1, keepdims=True), 0.0)
-        obj_vel = np.where(intact[:, None], rigid_velocity_2d(pose, gp, v_m), 0.0)
-        contacts = batch_contacts(self, rows, axle, phi, arm.reshape(R, n, -1), x_m, x_b, pose,
-                                  intact)
-        return dict(axle_pos=axle, yaw_rate=yaw_rate, arm_angles=arm.reshape(R, n, -1),
-                    joint_vel=joint_vel, singular=singular, object_pose=pose,
-                    object_vel=obj_vel, grasp_force=force, internal_force=internal,
-                    peak_grasp_force=np.linalg.norm(force, axis=2), contacts=contacts)
-
-    def _derive_two_link(self, rows) -> dict:
-        """:meth:`_derive` for two-link arms: one compiled pass (:mod:`.readout_kernel`)."""
-        rp = self.config.robot
-        l1, l2 = rp.link_lengths
-        index = (np.arange(self.num_envs)[rows] if isinstance(rows, slice)
-                 else np.asarray(rows, dtype=np.int64))
-        out = two_link_readout(
-            index, self._heading, self._ee_pos, self._ee_vel, self._base_pos, self._base_vel,
-            self._reach_flag, self.out_of_reach, self._intact, self.grasp_points,
-            self._object_pose, self._weight_share, lookahead=self._d, l1=l1, l2=l2,
-            threshold=rp.singularity_threshold, stiffness=self.config.grasp_stiffness)
-        manip = out.pop("manipulability")
-        phi, x_m, x_b = self._heading[rows], self._ee_pos[rows], self._base_pos[rows]
-        v_b, v_m = self._base_vel[rows], self._ee_vel[rows]
-        axle, arm = out["axle_pos"], out["arm_angles"]
-        R, n = phi.shape
-        threshold = rp.singularity_threshold
-
-        def joint_vel():
-            # theta_dot is only read out (no observation uses it): computed when first asked
-            m = R * n
-            flat_in = (axle.reshape(m, 2), phi.reshape(m), arm.reshape(m, 2), x_b.reshape(m, 2),
-                       v_b.reshape(m, 2), v_m.reshape(m, 2))
-            return self._joint_rates(flat_in, manip.reshape(m) < threshold).reshape(R, n, -1)
-
-        out["joint_vel"] = _Lazy(joint_vel)
-        out["contacts"] = batch_contacts(self, rows, axle, phi, arm, x_m, x_b,
-                                         out["object_pose"], self._intact[rows])
-        return out
+        return derive(self, rows)
 
     def _store(self, rows, out: dict) -> None:
         self._object_pose = out["object_pose"] if isinstance(rows, slice) else _set_rows(
@@ -379,27 +315,6 @@ class BatchIdealWorld:
             for f in ("base_obstacle", "base_base", "arm_obstacle", "object_obstacle", "substeps")
         ))
         self._out = new
-
-    def _model_rates(self, axle, phi, arm, x_b, v_b, v_m):
-        """theta_dot (m, k+2) and manipulability (m,) from the nominal model (damped inverse)."""
-        model = self.model
-        kin = model.kinematics(axle, phi, arm, np.zeros((len(phi), model.m)))
-        return model.joint_velocities(kin, v_m, v_b), kin.manipulability
-
-    def _joint_rates(self, flat_in, low: np.ndarray) -> np.ndarray:
-        """theta_dot of two-link arms: closed form (:func:`two_link.joint_rates`, equal to
-        :meth:`NominalModel.joint_velocities` away from singularities, where the model's
-        weighted inverse is the exact inverse), the model's damped inverse where ``low``."""
-        axle, phi, arm, x_b, v_b, v_m = flat_in
-        rp = self.config.robot
-        l1, l2 = rp.link_lengths
-        thd = two_link.joint_rates(phi, arm, axle, x_b, v_b, v_m, l1, l2, self._d,
-                                   rp.wheel_radius, rp.half_track)
-        if low.any():
-            idx = np.nonzero(low)[0]
-            thd[idx] = self._model_rates(axle[idx], phi[idx], arm[idx], x_b[idx], v_b[idx],
-                                         v_m[idx])[0]
-        return thd
 
     def state(self) -> BatchState:
         """The current read-out of every env."""
@@ -425,19 +340,9 @@ class BatchIdealWorld:
         self._closed = True
 
 
-class _Lazy:
-    """An array computed on first use (``BatchState`` evaluates it when the field is read)."""
-
-    def __init__(self, fn):
-        self.fn = fn
-
-    def __call__(self) -> np.ndarray:
-        return self.fn()
-
-
 def _set_rows(arr, rows, value) -> np.ndarray:
-    arr = arr() if isinstance(arr, _Lazy) else arr
-    value = value() if isinstance(value, _Lazy) else value
+    arr = arr() if isinstance(arr, Lazy) else arr
+    value = value() if isinstance(value, Lazy) else value
     out = arr.copy()
     out[rows] = value
     return out

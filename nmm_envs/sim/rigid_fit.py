@@ -80,93 +80,89 @@ def rigid_velocity_2d(pose: np.ndarray, local: np.ndarray, world_vel: np.ndarray
     return out
 
 
+# The compiled routines take whole arrays and an index (no array views: in compiled code each
+# view costs reference counting)
 @numba.njit(nogil=True)
-def fit_one(local, world, out):  # pragma: no cover - compiled
-    """The least-squares pose of one point set (as :func:`fit_rigid_2d`).
+def fit_one(local, world, m):  # pragma: no cover - compiled
+    """The least-squares pose of the point set ``m`` (as :func:`fit_rigid_2d`).
 
-    ``local``, ``world`` (n, 2), m; writes (x, y, yaw) into ``out`` (3,) and returns
-    ``(cos yaw, sin yaw)``. ``yaw = atan2(sum a_i x b_i, sum a_i . b_i)`` for the centred
-    points ``a_i`` (body) and ``b_i`` (world); 0 for a single point.
+    ``local``, ``world`` (M, n, 2), m. Returns ``(x, y, yaw, cos yaw, sin yaw)``, with
+    ``yaw = atan2(sum a_i x b_i, sum a_i . b_i)`` for the centred points ``a_i`` (body) and
+    ``b_i`` (world); 0 for a single point.
     """
-    n = local.shape[0]
+    n = local.shape[1]
     clx = cly = cwx = cwy = 0.0
     for i in range(n):
-        clx += local[i, 0]
-        cly += local[i, 1]
-        cwx += world[i, 0]
-        cwy += world[i, 1]
+        clx += local[m, i, 0]
+        cly += local[m, i, 1]
+        cwx += world[m, i, 0]
+        cwy += world[m, i, 1]
     clx, cly, cwx, cwy = clx / n, cly / n, cwx / n, cwy / n
     yaw = 0.0
     if n > 1:
         cross = dot = 0.0
         for i in range(n):
-            ax, ay = local[i, 0] - clx, local[i, 1] - cly
-            bx, by = world[i, 0] - cwx, world[i, 1] - cwy
+            ax, ay = local[m, i, 0] - clx, local[m, i, 1] - cly
+            bx, by = world[m, i, 0] - cwx, world[m, i, 1] - cwy
             cross += ax * by - ay * bx
             dot += ax * bx + ay * by
         yaw = math.atan2(cross, dot)
     c, s = math.cos(yaw), math.sin(yaw)
-    out[0] = cwx - (c * clx - s * cly)
-    out[1] = cwy - (s * clx + c * cly)
-    out[2] = yaw
-    return c, s
+    return cwx - (c * clx - s * cly), cwy - (s * clx + c * cly), yaw, c, s
 
 
 @numba.njit(nogil=True)
-def transform_one(px, py, c, s, local, out):  # pragma: no cover - compiled
-    """World points ``out`` (n, 2) of body points ``local`` (n, 2) for the pose (px, py, yaw)
-    given as its position (m) and ``c, s = cos yaw, sin yaw``."""
-    for i in range(local.shape[0]):
-        lx, ly = local[i, 0], local[i, 1]
-        out[i, 0] = c * lx - s * ly + px
-        out[i, 1] = s * lx + c * ly + py
+def transform_one(px, py, c, s, local, m, out, mo):  # pragma: no cover - compiled
+    """World points ``out[mo]`` (n, 2) of the body points ``local[m]`` (n, 2) for the pose
+    (px, py, yaw) given as its position (m) and ``c, s = cos yaw, sin yaw``."""
+    for i in range(local.shape[1]):
+        lx, ly = local[m, i, 0], local[m, i, 1]
+        out[mo, i, 0] = c * lx - s * ly + px
+        out[mo, i, 1] = s * lx + c * ly + py
 
 
 @numba.njit(nogil=True)
-def twist_one(px, py, points, vel, out):  # pragma: no cover - compiled
-    """The least-squares twist (as :func:`rigid_velocity_2d`) of one body at (px, py) (m),
-    from the world positions ``points`` (n, 2), m, and velocities ``vel`` (n, 2), m/s, of its
-    points; written into ``out`` (3,) (m/s, m/s, rad/s)."""
-    n = points.shape[0]
+def twist_one(px, py, points, mp, vel, mv):  # pragma: no cover - compiled
+    """The least-squares twist (vx, vy, omega) (m/s, m/s, rad/s; as :func:`rigid_velocity_2d`)
+    of a body at (px, py) (m), from the world positions ``points[mp]`` (n, 2), m, and the
+    velocities ``vel[mv]`` (n, 2), m/s, of its points."""
+    n = points.shape[1]
     if n == 1:
-        out[0], out[1], out[2] = vel[0, 0], vel[0, 1], 0.0
-        return
+        return vel[mv, 0, 0], vel[mv, 0, 1], 0.0
     rmx = rmy = vmx = vmy = 0.0
     for i in range(n):
-        rmx += points[i, 0] - px
-        rmy += points[i, 1] - py
-        vmx += vel[i, 0]
-        vmy += vel[i, 1]
+        rmx += points[mp, i, 0] - px
+        rmy += points[mp, i, 1] - py
+        vmx += vel[mv, i, 0]
+        vmy += vel[mv, i, 1]
     rmx, rmy, vmx, vmy = rmx / n, rmy / n, vmx / n, vmy / n
     num = den = 0.0
     for i in range(n):
-        rx, ry = (points[i, 0] - px) - rmx, (points[i, 1] - py) - rmy
-        vx, vy = vel[i, 0] - vmx, vel[i, 1] - vmy
+        rx, ry = (points[mp, i, 0] - px) - rmx, (points[mp, i, 1] - py) - rmy
+        vx, vy = vel[mv, i, 0] - vmx, vel[mv, i, 1] - vmy
         num += rx * vy - ry * vx
         den += rx * rx + ry * ry
     omega = num / den
-    out[0] = vmx + omega * rmy
-    out[1] = vmy - omega * rmx
-    out[2] = omega
+    return vmx + omega * rmy, vmy - omega * rmx, omega
 
 
 @numba.njit(nogil=True)
 def _fit_kernel(local, world, out):  # pragma: no cover - compiled
     for m in range(out.shape[0]):
-        fit_one(local[m], world[m], out[m])
+        out[m, 0], out[m, 1], out[m, 2], _, _ = fit_one(local, world, m)
 
 
 @numba.njit(nogil=True)
 def _transform_kernel(pose, local, out):  # pragma: no cover - compiled
     for m in range(out.shape[0]):
         yaw = pose[m, 2]
-        transform_one(pose[m, 0], pose[m, 1], math.cos(yaw), math.sin(yaw), local[m], out[m])
+        transform_one(pose[m, 0], pose[m, 1], math.cos(yaw), math.sin(yaw), local, m, out, m)
 
 
 @numba.njit(nogil=True)
 def _twist_kernel(pose, local, vel, out):  # pragma: no cover - compiled
-    points = np.empty((local.shape[1], 2))
+    points = np.empty((1, local.shape[1], 2))
     for m in range(out.shape[0]):
         yaw = pose[m, 2]
-        transform_one(pose[m, 0], pose[m, 1], math.cos(yaw), math.sin(yaw), local[m], points)
-        twist_one(pose[m, 0], pose[m, 1], points, vel[m], out[m])
+        transform_one(pose[m, 0], pose[m, 1], math.cos(yaw), math.sin(yaw), local, m, points, 0)
+        out[m, 0], out[m, 1], out[m, 2] = twist_one(pose[m, 0], pose[m, 1], points, 0, vel, m)
