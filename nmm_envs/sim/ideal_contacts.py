@@ -20,7 +20,7 @@ from .batch_state import BatchContacts
 from .config import BoxObstacle
 from .geometry2d import rect_gap_one, segment_rect_distance_one
 
-__all__ = ["PaddedObstacles", "batch_contacts"]
+__all__ = ["PaddedObstacles", "batch_contacts", "readonly"]
 
 _FAR = 1e9  # centre of a padding box: never near anything
 
@@ -78,6 +78,19 @@ class PaddedObstacles:
             self.valid[b, j] = True
 
 
+def readonly(a, dtype=float) -> np.ndarray:
+    """``a`` as a read-only C-contiguous array of ``dtype`` (a view if ``a`` is writable).
+
+    The compiled loops' inputs go through it, so that they see one array type whether the
+    world's arrays were already handed out (frozen) or not, and are compiled once.
+    """
+    a = np.ascontiguousarray(a, dtype=dtype)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
+
 def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) -> BatchContacts:
     """Contacts of the envs ``rows`` of the ideal world ``w`` at the given state.
 
@@ -106,13 +119,14 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     arm_obstacle = np.zeros((R, n), dtype=bool)
     object_obstacle = np.zeros(R, dtype=bool)
     substeps = np.zeros(R, dtype=np.int64)
-    f = np.ascontiguousarray
-    _kernel(index, f(axle, float), f(phi, float), f(arm, float), f(ee_pos, float),
-            f(base_pos, float), f(obj_pose, float), f(intact, np.bool_), w._fp_center,
-            w._fp_half, float(w._fp_radius), w._link_lengths, w._arm_radii,
-            float(w._max_reach), w._obj_box_center, w._obj_box_half, w._obj_radius,
-            w._arm_mask, w._object_mask, ob.centre, ob.half, ob.yaw, ob.radius, ob.valid,
-            base_obstacle, base_base, arm_obstacle, object_obstacle, substeps)
+    f = readonly
+    _kernel(f(index, np.int64), f(axle), f(phi), f(arm), f(ee_pos), f(base_pos), f(obj_pose),
+            f(intact, np.bool_), f(w._fp_center), f(w._fp_half), float(w._fp_radius),
+            f(w._link_lengths), f(w._arm_radii), float(w._max_reach), f(w._obj_box_center),
+            f(w._obj_box_half), f(w._obj_radius), f(w._arm_mask, np.bool_),
+            f(w._object_mask, np.bool_), f(ob.centre), f(ob.half), f(ob.yaw), f(ob.radius),
+            f(ob.valid, np.bool_), base_obstacle, base_base, arm_obstacle, object_obstacle,
+            substeps)
     return BatchContacts(base_obstacle, base_base, arm_obstacle, object_obstacle, substeps)
 
 

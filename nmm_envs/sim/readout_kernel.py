@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 from . import two_link
-from .ideal_contacts import batch_contacts
+from .ideal_contacts import batch_contacts, readonly
 from .rigid_fit import (
     fit_one,
     fit_rigid_2d,
@@ -194,9 +194,11 @@ def two_link_readout(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_fl
                singular=np.empty((R, n), dtype=np.bool_), object_pose=np.empty((R, 3)),
                object_vel=np.empty((R, 3)), grasp_force=np.empty((R, n, 3)),
                internal_force=np.empty((R, n, 2)), peak_grasp_force=np.empty((R, n)))
-    _kernel(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_flag, out_of_reach, intact,
-            grasp_points, frozen_pose, weight_share, float(lookahead), float(l1), float(l2),
-            float(threshold), float(stiffness), out["axle_pos"], out["yaw_rate"],
+    f = readonly
+    _kernel(f(rows, np.int64), f(heading), f(ee_pos), f(ee_vel), f(base_pos), f(base_vel),
+            f(reach_flag, np.bool_), f(out_of_reach, np.bool_), f(intact, np.bool_),
+            f(grasp_points), f(frozen_pose), f(weight_share), float(lookahead), float(l1),
+            float(l2), float(threshold), float(stiffness), out["axle_pos"], out["yaw_rate"],
             out["arm_angles"], out["manipulability"], out["singular"], out["object_pose"],
             out["object_vel"], out["grasp_force"], out["internal_force"],
             out["peak_grasp_force"])
