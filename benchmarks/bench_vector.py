@@ -1,6 +1,6 @@
 """Throughput of the natively batched env (ideal backend) against VMAS, in the same run.
 
-Random actions; observations, rewards and auto-reset included. For each batch size B:
+Random actions (drawn every step on both sides); observations, rewards and auto-reset included. For each batch size B:
 agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 16
 agents (a different instance per env; up to ``--max-procedural`` envs, since the reset draws
 every instance), bytes of env state per env (traced with ``tracemalloc`` after one step, at
@@ -47,14 +47,16 @@ def time_ours(kind: str, B: int, seconds: float, runs: int) -> list[float]:
     env = _ours(kind, B)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, (8, B, env.n_agents, 4))
-    for k in range(3):
-        env.step(acts[k])
+    shape = (B, env.n_agents, 4)
+    for _ in range(3):
+        env.step(rng.uniform(-1, 1, shape))
     out = []
     for _ in range(runs):
         steps, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds or steps < 3:
-            env.step(acts[steps % 8])
+            # fresh actions every step (as VMAS's side draws them): a random walk, not the
+            # drift a short cycle of action sets would give the bases
+            env.step(rng.uniform(-1, 1, shape))
             steps += 1
         out.append(steps * B * env.n_agents / (time.perf_counter() - start))
     env.close()

@@ -51,7 +51,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import quad
 
-from .baseline_kernel import POLYLINE, SINE, baseline_states, sine_terms, tangent_rates_array
+from .baseline_kernel import (
+    POLYLINE,
+    SINE,
+    baseline_states,
+    sine_params,
+    sine_terms,
+    tangent_rates_array,
+)
 from .ramp_kernel import polyline_terms
 
 __all__ = [
@@ -303,8 +310,8 @@ class SineBaseline(Baseline):
             raise ValueError(f"tau must be > 0 (inf for no sine), got {parts['tau'].tolist()}")
         if not np.isfinite(sigma_start) or np.isnan(sigma_end) or sigma_end <= sigma_start:
             raise ValueError("need finite sigma_start < sigma_end")
-        self._p = np.concatenate([parts["origin"], parts["slope"], parts["amplitude"],
-                                  parts["tau"]])
+        self._p = sine_params(parts["origin"], parts["slope"], parts["amplitude"],
+                              parts["tau"])
         self._p.flags.writeable = False
         self.sigma_start, self.sigma_end = float(sigma_start), float(sigma_end)
 

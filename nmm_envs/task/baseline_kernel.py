@@ -25,8 +25,8 @@ import numpy as np
 
 from .ramp_kernel import ramp_point
 
-__all__ = ["POLYLINE", "SINE", "baseline_states", "kernel_args", "sine_terms", "state_point",
-           "tangent_rates", "tangent_rates_array"]
+__all__ = ["POLYLINE", "SINE", "baseline_states", "kernel_args", "sine_params", "sine_terms",
+           "state_point", "tangent_rates", "tangent_rates_array"]
 
 SINE, POLYLINE = 0, 1
 """Kinds of compiled baselines (the first argument of :func:`baseline_states`)."""
@@ -38,10 +38,12 @@ _PI, _TWO_PI = math.pi, 2.0 * math.pi
 def tangent_rates(x1x, x1y, x2x, x2y, x3x, x3y):  # pragma: no cover - compiled
     """(phi', phi'', |X'|^2) from the first three derivatives of X_r0 (scalars)."""
     sq = x1x * x1x + x1y * x1y
+    inv = 1.0 / sq
     c12 = x1x * x2y - x1y * x2x
     dot12 = x1x * x2x + x1y * x2y
     c13 = x1x * x3y - x1y * x3x
-    return c12 / sq, c13 / sq - 2.0 * c12 * dot12 / (sq * sq), sq
+    dphi = c12 * inv
+    return dphi, c13 * inv - 2.0 * dphi * dot12 * inv, sq
 
 
 @numba.njit(nogil=True, error_model="numpy")  # 0/0 gives nan: flagged, then raised
@@ -66,35 +68,42 @@ def tangent_rates_array(x1, x2, x3):
 
 
 @numba.njit(nogil=True, inline="always")
-def sine_point(x, p):  # pragma: no cover - compiled
-    """X_r0 and its three derivatives (8 scalars) of a sine baseline with parameters ``p``
-    (8,): origin (2), slope (2), amplitude (2), sigma scale tau (2) of
-    ``X_c(s) = o_c + v_c s + A_c sin(s / tau_c)``."""
+def sine_point(x, p, e):  # pragma: no cover - compiled
+    """X_r0 and its three derivatives (8 scalars) of sine baseline ``e`` with parameters
+    ``p[e]`` (:func:`sine_params`) of ``X_c(s) = o_c + v_c s + A_c sin(s / tau_c)``."""
     sx = cx = sy = cy = 0.0  # an axis without a sine contributes exact zeros
-    if p[4] != 0.0:
-        sx, cx = math.sin(x / p[6]), math.cos(x / p[6])
-    if p[5] != 0.0:
-        sy, cy = math.sin(x / p[7]), math.cos(x / p[7])
-    return (p[0] + p[2] * x + p[4] * sx, p[1] + p[3] * x + p[5] * sy,
-            p[2] + p[4] * cx / p[6], p[3] + p[5] * cy / p[7],
-            -p[4] * sx / (p[6] * p[6]), -p[5] * sy / (p[7] * p[7]),
-            -p[4] * cx / (p[6] * p[6] * p[6]), -p[5] * cy / (p[7] * p[7] * p[7]))
+    if p[e, 4] != 0.0:
+        sx, cx = math.sin(x / p[e, 6]), math.cos(x / p[e, 6])
+    if p[e, 5] != 0.0:
+        sy, cy = math.sin(x / p[e, 7]), math.cos(x / p[e, 7])
+    return (p[e, 0] + p[e, 2] * x + p[e, 4] * sx, p[e, 1] + p[e, 3] * x + p[e, 5] * sy,
+            p[e, 2] + p[e, 8] * cx, p[e, 3] + p[e, 9] * cy, -p[e, 10] * sx, -p[e, 11] * sy,
+            -p[e, 12] * cx, -p[e, 13] * cy)
+
+
+def sine_params(origin, slope, amplitude, tau) -> np.ndarray:
+    """The parameter row (14,) of :func:`sine_point`: o, v, A, tau (2 each) and the derivative
+    amplitudes A / tau, A / tau^2, A / tau^3 (2 each; 0 where A = 0)."""
+    o, v, A, tau = (np.asarray(a, dtype=float) for a in (origin, slope, amplitude, tau))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = [np.where(A == 0.0, 0.0, A / tau**m) for m in (1, 2, 3)]
+    return np.concatenate([o, v, A, tau, *k])
 
 
 @numba.njit(nogil=True)
 def _sine_loop(s, p, out):  # pragma: no cover - compiled
     for j in range(s.shape[0]):
-        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(s[j], p)
+        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(s[j], p, 0)
         out[0, j, 0], out[0, j, 1], out[1, j, 0], out[1, j, 1] = a0, a1, b0, b1
         out[2, j, 0], out[2, j, 1], out[3, j, 0], out[3, j, 1] = c0, c1, e0, e1
 
 
 def sine_terms(sigma, p):
-    """X_r0, X', X'', X''' (m, 2) of the sine baseline with parameters ``p`` (8,) (see
-    :func:`sine_point`) at ``sigma`` (m,)."""
+    """X_r0, X', X'', X''' (m, 2) of the sine baseline with parameters ``p`` (14,)
+    (:func:`sine_params`) at ``sigma`` (m,)."""
     s = np.ascontiguousarray(sigma, dtype=np.float64)
     out = np.empty((4, len(s), 2))
-    _sine_loop(s, np.ascontiguousarray(p, np.float64), out)
+    _sine_loop(s, np.ascontiguousarray(p, np.float64).reshape(1, -1), out)
     return out[0], out[1], out[2], out[3]
 
 
@@ -103,7 +112,7 @@ def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta):  # pragma: no c
     """The baseline state at sigma ``x`` of parameter set ``e``: X_r0 (2), X' (2), X'' (2),
     phi, phi', phi'' and ``|X'|^2`` (10 scalars)."""
     if kind == SINE:
-        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine[e])
+        a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine, e)
         ang = math.atan2(b1, b0)
     else:
         a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
@@ -164,8 +173,9 @@ def baseline_states(kind: int, sigma: np.ndarray, which: np.ndarray, params: dic
         Finite path parameters; row r uses parameter set ``which[r]``.
     which : ndarray (R,) of int
     params : dict
-        ``{"sine": (E, 8)}`` or the stacked polyline arrays ``s0`` (E,), ``p0``, ``v0`` (E, 2),
-        ``corners``, ``widths`` (E, C), ``dv`` (E, C, 2) and ``theta`` (E, C + 1).
+        ``{"sine": (E, 14)}`` (:func:`sine_params`) or the stacked polyline arrays ``s0``
+        (E,), ``p0``, ``v0`` (E, 2), ``corners``, ``widths`` (E, C), ``dv`` (E, C, 2) and
+        ``theta`` (E, C + 1).
 
     Raises
     ------

@@ -86,8 +86,8 @@ def _served(kind, which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, r
                             kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
                         bad += sq <= 1e-24
                         # cos / sin of the tangent angle: the unit tangent (no trigonometry)
-                        norm = math.sqrt(sq)
-                        c, s = b0 / norm, b1 / norm
+                        inv = 1.0 / math.sqrt(sq)
+                        c, s = b0 * inv, b1 * inv
                     if j == 0:
                         v = rate[r, st, i]
                     else:
