@@ -249,34 +249,33 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
         yaw = obj_pose[e, 2]
         cy, sy = math.cos(yaw), math.sin(yaw)
         for i in range(n):
-            row = out[e, i]
             for d in range(2):
-                row[o_ee + d] = ee_pos[e, i, d]
-                row[o_eev + d] = ee_vel[e, i, d]
-                row[o_b + d] = base_pos[e, i, d]
-                row[o_bv + d] = base_vel[e, i, d]
-                row[o_erp + d] = e_pos[e, i, d] - ee_pos[e, i, d]
-                row[o_erv + d] = e_vel[e, i, d]
-                row[o_brp + d] = b_pos[e, i, d] - base_pos[e, i, d]
-                row[o_brv + d] = b_vel[e, i, d]
-                row[o_era + d] = e_acc[e, i, d]
-                row[o_bra + d] = b_acc[e, i, d]
+                out[e, i, o_ee + d] = ee_pos[e, i, d]
+                out[e, i, o_eev + d] = ee_vel[e, i, d]
+                out[e, i, o_b + d] = base_pos[e, i, d]
+                out[e, i, o_bv + d] = base_vel[e, i, d]
+                out[e, i, o_erp + d] = e_pos[e, i, d] - ee_pos[e, i, d]
+                out[e, i, o_erv + d] = e_vel[e, i, d]
+                out[e, i, o_brp + d] = b_pos[e, i, d] - base_pos[e, i, d]
+                out[e, i, o_brv + d] = b_vel[e, i, d]
+                out[e, i, o_era + d] = e_acc[e, i, d]
+                out[e, i, o_bra + d] = b_acc[e, i, d]
                 for j in range(H):
-                    row[o_erp + 2 * (j + 1) + d] = ep_pos[e, j, i, d] - ee_pos[e, i, d]
-                    row[o_erv + 2 * (j + 1) + d] = ep_vel[e, j, i, d]
-                    row[o_brp + 2 * (j + 1) + d] = bp_pos[e, j, i, d] - base_pos[e, i, d]
-                    row[o_brv + 2 * (j + 1) + d] = bp_vel[e, j, i, d]
-                row[o_obj + d] = obj_pose[e, d] - ee_pos[e, i, d]
-                row[o_gr + d] = internal[e, i, d]
-            row[o_h] = math.cos(heading[e, i])
-            row[o_h + 1] = math.sin(heading[e, i])
+                    out[e, i, o_erp + 2 * (j + 1) + d] = ep_pos[e, j, i, d] - ee_pos[e, i, d]
+                    out[e, i, o_erv + 2 * (j + 1) + d] = ep_vel[e, j, i, d]
+                    out[e, i, o_brp + 2 * (j + 1) + d] = bp_pos[e, j, i, d] - base_pos[e, i, d]
+                    out[e, i, o_brv + 2 * (j + 1) + d] = bp_vel[e, j, i, d]
+                out[e, i, o_obj + d] = obj_pose[e, d] - ee_pos[e, i, d]
+                out[e, i, o_gr + d] = internal[e, i, d]
+            out[e, i, o_h] = math.cos(heading[e, i])
+            out[e, i, o_h + 1] = math.sin(heading[e, i])
             for j in range(k):
                 a = arm[e, i, j]
-                row[o_arm + j] = math.atan2(math.sin(a), math.cos(a))
-            row[o_sig] = sig_ee[e, i]
-            row[o_sig + 1] = sig_base[e, i]
-            row[o_sc] = scale[e]
-            row[o_tl] = time_left[e]
+                out[e, i, o_arm + j] = math.atan2(math.sin(a), math.cos(a))
+            out[e, i, o_sig] = sig_ee[e, i]
+            out[e, i, o_sig + 1] = sig_base[e, i]
+            out[e, i, o_sc] = scale[e]
+            out[e, i, o_tl] = time_left[e]
             for m in range(M):
                 if by_graph:  # slot m holds robot j; its mask is the graph's a_ij
                     j = nb_idx[0, i, m]
@@ -285,18 +284,18 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
                     w = nb_mask[e, i, m]
                     j = nb_idx[e, i, m]
                 at = o_nb + 11 * m  # NEIGHBOUR_FIELDS order
-                row[at] = w * w
+                out[e, i, at] = w * w
                 for d in range(2):
-                    row[at + 1 + d] = (ee_pos[e, j, d] - ee_pos[e, i, d]) * w
-                    row[at + 3 + d] = ee_vel[e, j, d] * w
-                    row[at + 5 + d] = (base_pos[e, j, d] - base_pos[e, i, d]) * w
-                    row[at + 7 + d] = base_vel[e, j, d] * w
-                row[at + 9] = sig_ee[e, j] * w
-                row[at + 10] = sig_base[e, j] * w
-            row[o_obj + 2] = cy
-            row[o_obj + 3] = sy
+                    out[e, i, at + 1 + d] = (ee_pos[e, j, d] - ee_pos[e, i, d]) * w
+                    out[e, i, at + 3 + d] = ee_vel[e, j, d] * w
+                    out[e, i, at + 5 + d] = (base_pos[e, j, d] - base_pos[e, i, d]) * w
+                    out[e, i, at + 7 + d] = base_vel[e, j, d] * w
+                out[e, i, at + 9] = sig_ee[e, j] * w
+                out[e, i, at + 10] = sig_base[e, j] * w
+            out[e, i, o_obj + 2] = cy
+            out[e, i, o_obj + 3] = sy
             for d in range(3):
-                row[o_obj + 4 + d] = obj_vel[e, d]
+                out[e, i, o_obj + 4 + d] = obj_vel[e, d]
             g = grasp_force[e, i]
-            row[o_gr + 2] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
-            row[o_gr + 3] = 1.0 if intact[e] else 0.0
+            out[e, i, o_gr + 2] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            out[e, i, o_gr + 3] = 1.0 if intact[e] else 0.0
