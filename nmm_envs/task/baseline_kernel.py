@@ -126,27 +126,36 @@ def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta):  # pragma: no c
     return a0, a1, b0, b1, c0, c1, ang, ra, rb, sq
 
 
-@numba.njit(nogil=True, error_model="numpy")
-def _states(kind, sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, phi, dphi,
-            ddphi):  # pragma: no cover - compiled
-    R, m = sig.shape
-    bad = 0
-    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
-    for r in range(R):
-        e = which[r]
-        last = math.nan
-        for j in range(m):
-            x = sig[r, j]
-            if x != last:  # a repeated sigma (nodes in step) keeps the previous point's state
-                last = x
-                a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
-                    kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
-                bad += sq <= 1e-24
-            pos[r, j, 0], pos[r, j, 1] = a0, a1
-            d1[r, j, 0], d1[r, j, 1] = b0, b1
-            d2[r, j, 0], d2[r, j, 1] = c0, c1
-            phi[r, j], dphi[r, j], ddphi[r, j] = ang, ra, rb
-    return bad
+def _states_for(kind: int):
+    """The states loop compiled for one baseline kind (a constant inside it: a kind chosen at
+    run time keeps both formulas in the loop, which then runs several times slower)."""
+
+    @numba.njit(nogil=True, error_model="numpy")
+    def states(sig, which, sine, s0, p0, v0, cs, w, dv, theta, pos, d1, d2, phi, dphi, ddphi
+               ):  # pragma: no cover - compiled
+        R, m = sig.shape
+        bad = 0
+        a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
+        for r in range(R):
+            e = which[r]
+            last = math.nan
+            for j in range(m):
+                x = sig[r, j]
+                if x != last:  # a repeated sigma (nodes in step) keeps the previous state
+                    last = x
+                    a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
+                        kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
+                    bad += sq <= 1e-24
+                pos[r, j, 0], pos[r, j, 1] = a0, a1
+                d1[r, j, 0], d1[r, j, 1] = b0, b1
+                d2[r, j, 0], d2[r, j, 1] = c0, c1
+                phi[r, j], dphi[r, j], ddphi[r, j] = ang, ra, rb
+        return bad
+
+    return states
+
+
+_STATES = {SINE: _states_for(SINE), POLYLINE: _states_for(POLYLINE)}
 
 
 _NONE2 = np.zeros((1, 1))
@@ -188,8 +197,8 @@ def baseline_states(kind: int, sigma: np.ndarray, which: np.ndarray, params: dic
     m = flat.shape[1]
     pos, d1, d2 = np.empty((R, m, 2)), np.empty((R, m, 2)), np.empty((R, m, 2))
     phi, dphi, ddphi = np.empty((R, m)), np.empty((R, m)), np.empty((R, m))
-    bad = _states(kind, flat, np.ascontiguousarray(which, np.int64), *kernel_args(kind, params),
-                  pos, d1, d2, phi, dphi, ddphi)
+    bad = _STATES[kind](flat, np.ascontiguousarray(which, np.int64),
+                        *kernel_args(kind, params), pos, d1, d2, phi, dphi, ddphi)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     vec, sca = s.shape + (2,), s.shape

@@ -16,7 +16,7 @@ import math
 import numba
 import numpy as np
 
-from .baseline_kernel import kernel_args, state_point
+from .baseline_kernel import POLYLINE, SINE, kernel_args, state_point
 from .node_kernel import node_point
 
 __all__ = ["served_references"]
@@ -55,7 +55,7 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
     M = np.shape(scales)[1]
     sig, phi = np.empty((R, 2, M, n)), np.empty((R, 2, M, n))
     nodes = np.empty((4, R, 2, M, n, 2))
-    bad = _served(kind, f(which, np.int64), *kernel_args(kind, params), f(sigma, np.float64),
+    bad = _SERVED[kind](f(which, np.int64), *kernel_args(kind, params), f(sigma, np.float64),
                   f(step, np.float64), f(end, np.float64), f(rate, np.float64),
                   f(v_s, np.float64), f(ee_off, np.float64), f(base_off, np.float64),
                   f(scales, np.float64), f(scale_rates, np.float64), sig, phi, nodes)
@@ -64,41 +64,50 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
     return sig, phi, nodes
 
 
-@numba.njit(nogil=True, error_model="numpy")
-def _served(kind, which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, rate, v_s,
-            ee_off, base_off, scales, srates, sig, phi, out):  # pragma: no cover - compiled
-    R, _, M, n = sig.shape
-    bad = 0
-    a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
-    c = s = 0.0
-    for r in range(R):
-        e = which[r]
-        last = math.nan
-        for j in range(M):  # steps outer: equal EE and base sigmas share one state
-            for st in range(2):
-                off = ee_off if st == 0 else base_off
-                y, yd = (1.0, 0.0) if st == 0 else (scales[r, j], srates[r, j])
-                for i in range(n):
-                    x = min(sigma[r, st, i] + float(j) * step[r], end[r])
-                    if x != last:  # a repeated sigma keeps the previous point's state
-                        last = x
-                        a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
-                            kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
-                        bad += sq <= 1e-24
-                        # cos / sin of the tangent angle: the unit tangent (no trigonometry)
-                        inv = 1.0 / math.sqrt(sq)
-                        c, s = b0 * inv, b1 * inv
-                    if j == 0:
-                        v = rate[r, st, i]
-                    else:
-                        v = v_s[r] if x < end[r] else 0.0
-                    lx, ly = off[r, i, 0], off[r, i, 1]
-                    px, py, vx, vy, ax, ay, gx, gy = node_point(
-                        c, s, ra, rb, v, 0.0, y * lx, y * ly, yd * lx, yd * ly, 0.0, 0.0, a0, a1,
-                        b0, b1, c0, c1)
-                    sig[r, st, j, i], phi[r, st, j, i] = x, ang
-                    out[0, r, st, j, i, 0], out[0, r, st, j, i, 1] = px, py
-                    out[1, r, st, j, i, 0], out[1, r, st, j, i, 1] = vx, vy
-                    out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay
-                    out[3, r, st, j, i, 0], out[3, r, st, j, i, 1] = gx, gy
-    return bad
+def _served_for(kind: int):
+    """The pass compiled for one baseline kind (a constant inside it, as in
+    :mod:`.baseline_kernel`)."""
+
+    @numba.njit(nogil=True, error_model="numpy")
+    def served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, rate, v_s, ee_off,
+               base_off, scales, srates, sig, phi, out):  # pragma: no cover - compiled
+        R, _, M, n = sig.shape
+        bad = 0
+        a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
+        c = s = 0.0
+        for r in range(R):
+            e = which[r]
+            last = math.nan
+            for j in range(M):  # steps outer: equal EE and base sigmas share one state
+                for st in range(2):
+                    off = ee_off if st == 0 else base_off
+                    y, yd = (1.0, 0.0) if st == 0 else (scales[r, j], srates[r, j])
+                    for i in range(n):
+                        x = min(sigma[r, st, i] + float(j) * step[r], end[r])
+                        if x != last:  # a repeated sigma keeps the previous point's state
+                            last = x
+                            a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
+                                kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
+                            bad += sq <= 1e-24
+                            # cos / sin of the tangent angle: the unit tangent (no trigonometry)
+                            inv = 1.0 / math.sqrt(sq)
+                            c, s = b0 * inv, b1 * inv
+                        if j == 0:
+                            v = rate[r, st, i]
+                        else:
+                            v = v_s[r] if x < end[r] else 0.0
+                        lx, ly = off[r, i, 0], off[r, i, 1]
+                        px, py, vx, vy, ax, ay, gx, gy = node_point(
+                            c, s, ra, rb, v, 0.0, y * lx, y * ly, yd * lx, yd * ly, 0.0, 0.0,
+                            a0, a1, b0, b1, c0, c1)
+                        sig[r, st, j, i], phi[r, st, j, i] = x, ang
+                        out[0, r, st, j, i, 0], out[0, r, st, j, i, 1] = px, py
+                        out[1, r, st, j, i, 0], out[1, r, st, j, i, 1] = vx, vy
+                        out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay
+                        out[3, r, st, j, i, 0], out[3, r, st, j, i, 1] = gx, gy
+        return bad
+
+    return served
+
+
+_SERVED = {k: _served_for(k) for k in (SINE, POLYLINE)}
