@@ -76,6 +76,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from .batch_state import BatchState
@@ -100,6 +101,29 @@ def _shared_key(cfg: WorldConfig) -> tuple:
     dist = None if cfg.disturbance is None else cfg.disturbance.key()
     return (cfg.robot, cfg.n_robots, cfg.control_period, cfg.physics_hz, cfg.grasp_stiffness,
             cfg.grasp_force_limit, cfg.ideal_grasp_breaks, dist)
+
+
+_NO_DISTURBANCE = np.zeros((0, 2))
+
+
+@numba.njit(nogil=True)
+def _integrate(x_m, v_m, x_b, v_b, u_t, u_n, T, dx, dv, out):  # pragma: no cover - compiled
+    """One period of the double integrators into ``out`` (4, B, n, 2): EE position and velocity
+    (plus the disturbance's integrals ``dx``, ``dv`` (B, 2), or (0, 2) for none), base position
+    and velocity: ``x + v T + u T^2 / 2``, ``v + u T``."""
+    half_T2 = T * T / 2.0
+    live = dx.shape[0] > 0
+    for b in range(x_m.shape[0]):
+        for i in range(x_m.shape[1]):
+            for d in range(2):
+                xm = x_m[b, i, d] + v_m[b, i, d] * T + u_t[b, i, d] * half_T2
+                vm = v_m[b, i, d] + u_t[b, i, d] * T
+                if live:
+                    xm += dx[b, d]
+                    vm += dv[b, d]
+                out[0, b, i, d], out[1, b, i, d] = xm, vm
+                out[2, b, i, d] = x_b[b, i, d] + v_b[b, i, d] * T + u_n[b, i, d] * half_T2
+                out[3, b, i, d] = v_b[b, i, d] + u_n[b, i, d] * T
 
 
 class BatchIdealWorld:
@@ -264,18 +288,14 @@ class BatchIdealWorld:
         B, n = self.num_envs, self.n_robots
         self._heading = heading_step(self._heading.reshape(-1), v_b.reshape(-1, 2),
                                      u_n.reshape(-1, 2), T, self._d, S, wrap=True).reshape(B, n)
-        # exact double integrators
-        half_T2 = T * T / 2.0
-        new_x_m = x_m + v_m * T + u_t * half_T2
-        new_v_m = v_m + u_t * T
+        # exact double integrators (new arrays: read-outs handed out earlier never change)
+        dx = dv = _NO_DISTURBANCE
         if dist_pos is not None:
             dv, dx = dist_model.integrals(t_u, T)
-            dv, dx = dv[env_t], dx[env_t]
-            new_x_m = new_x_m + dx[:, None, :]
-            new_v_m = new_v_m + dv[:, None, :]
-        self._ee_pos, self._ee_vel = new_x_m, new_v_m
-        self._base_pos = x_b + v_b * T + u_n * half_T2
-        self._base_vel = v_b + u_n * T
+            dv, dx = np.ascontiguousarray(dv[env_t]), np.ascontiguousarray(dx[env_t])
+        new = np.empty((4, B, n, 2))
+        _integrate(x_m, v_m, x_b, v_b, u_t, u_n, float(T), dx, dv, new)
+        self._ee_pos, self._ee_vel, self._base_pos, self._base_vel = new
         self.steps = self.steps + 1
         out = self._derive(slice(None))
         if self.config.ideal_grasp_breaks:
