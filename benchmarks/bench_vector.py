@@ -1,18 +1,20 @@
 """Throughput of the natively batched env (ideal backend) against VMAS, in the same run.
 
-Random actions (drawn every step on both sides); observations, rewards and auto-reset included. For each batch size B:
-agent-steps per second of ExampleA (3 agents) and of the procedural family with 5 and 16
-agents (a different instance per env; up to ``--max-procedural`` envs, since the reset draws
-every instance), bytes of env state per env (traced with ``tracemalloc`` after one step, at
-``min(B, 256)`` envs), and, when ``vmas`` is installed (``pip install vmas``),
-VMAS's ``transport`` scenario with 3 agents at the same B (``torch.set_num_threads(1)``,
-CPU). Also the single-env (B = 1) overhead of the env layer over its world: PettingZoo
-``ExampleA-v0`` step time vs ``BatchIdealWorld.step`` alone with the same commands.
+Random actions (drawn every step on both sides); observations, rewards and auto-reset
+included. For each batch size B: agent-steps per second of ExampleA (3 agents) and of the
+procedural family with 5 and 16 agents (a different instance per env; up to
+``--max-procedural`` envs, since the reset draws every instance), bytes of env state per env
+(traced with ``tracemalloc`` after one step, at ``min(B, 256)`` envs), and, when ``vmas`` is
+installed (``pip install vmas``), VMAS's ``transport`` scenario with 3 agents at the same B
+(``torch.set_num_threads(1)``, CPU). Also the single-env (B = 1) overhead of the env layer
+over its world: PettingZoo ``ExampleA-v0`` step time vs ``BatchIdealWorld.step`` alone with
+the same commands.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
-Medians over ``--runs`` timing windows of ``--seconds`` each, on one env per (kind, B) after a
-warm-up.
+Medians over ``--runs`` rounds; a round times one window of ``--seconds`` on every env of that B
+in turn (ours and VMAS interleaved, so a ratio compares windows a few seconds apart on this
+shared machine), each env built once and warmed up.
 """
 
 from __future__ import annotations
@@ -41,28 +43,6 @@ def _ours(kind: str, B: int):
     return nmm_envs.make_env("procedural", num_envs=B, procedural_config=cfg)
 
 
-def time_ours(kind: str, B: int, seconds: float, runs: int) -> list[float]:
-    """Agent-steps/s of ``runs`` timing windows of ``seconds`` on one env (built once: a
-    procedural batch draws B scenarios at its reset, which is not what is timed)."""
-    env = _ours(kind, B)
-    env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    shape = (B, env.n_agents, 4)
-    for _ in range(3):
-        env.step(rng.uniform(-1, 1, shape))
-    out = []
-    for _ in range(runs):
-        steps, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds or steps < 3:
-            # fresh actions every step (as VMAS's side draws them): a random walk, not the
-            # drift a short cycle of action sets would give the bases
-            env.step(rng.uniform(-1, 1, shape))
-            steps += 1
-        out.append(steps * B * env.n_agents / (time.perf_counter() - start))
-    env.close()
-    return out
-
-
 def bytes_per_env(kind: str, B: int) -> float:
     """Traced bytes per env of a batch of ``min(B, 256)`` envs after one step."""
     B = min(B, 256)
@@ -76,31 +56,82 @@ def bytes_per_env(kind: str, B: int) -> float:
     return size / B
 
 
-def time_vmas(B: int, seconds: float) -> float | None:
-    try:
+class _Ours:
+    """One of our batched envs with fresh random actions per step (a random walk, as VMAS's
+    side draws them; a short cycle of action sets would drive the bases ever faster)."""
+
+    def __init__(self, kind: str, B: int):
+        self.env = _ours(kind, B)  # built once: a procedural batch draws B scenarios at reset
+        self.env.reset(seed=0)
+        self.rng = np.random.default_rng(0)
+        self.shape = (B, self.env.n_agents, 4)
+        self.per_step = B * self.env.n_agents
+        self.window(0.0)  # warm-up
+
+    def window(self, seconds: float) -> float:
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds or steps < 3:
+            self.env.step(self.rng.uniform(-1, 1, self.shape))
+            steps += 1
+        return steps * self.per_step / (time.perf_counter() - start)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _Vmas:
+    """VMAS ``transport`` with 3 agents on the CPU, one thread, random actions."""
+
+    def __init__(self, B: int):
         import torch
         import vmas
+
+        torch.set_num_threads(1)
+        self.torch, self.B = torch, B
+        self.env = vmas.make_env("transport", num_envs=B, device="cpu", continuous_actions=True,
+                                 n_agents=3, seed=0)
+        self.env.reset()
+        self.gen = torch.Generator().manual_seed(0)
+        self.window(0.0)
+
+    def window(self, seconds: float) -> float:
+        env, torch = self.env, self.torch
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds or steps < 3:
+            acts = [torch.rand((self.B, 2), generator=self.gen) * 2 - 1 for _ in env.agents]
+            _, _, dones, _ = env.step(acts)
+            if dones.any():
+                for i in torch.nonzero(dones).flatten().tolist():
+                    env.reset_at(i)
+            steps += 1
+        return steps * self.B * 3 / (time.perf_counter() - start)
+
+
+def _has_vmas() -> bool:
+    try:
+        import torch  # noqa: F401
+        import vmas  # noqa: F401
     except ImportError:
-        return None
-    torch.set_num_threads(1)
-    env = vmas.make_env("transport", num_envs=B, device="cpu", continuous_actions=True,
-                        n_agents=3, seed=0)
-    env.reset()
-    gen = torch.Generator().manual_seed(0)
+        return False
+    return True
 
-    def actions():
-        return [torch.rand((B, 2), generator=gen) * 2 - 1 for _ in env.agents]
 
-    for _ in range(3):
-        env.step(actions())
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds or steps < 3:
-        _, _, dones, _ = env.step(actions())
-        if dones.any():
-            for i in torch.nonzero(dones).flatten().tolist():
-                env.reset_at(i)
-        steps += 1
-    return steps * B * 3 / (time.perf_counter() - start)
+def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int) -> dict:
+    """Agent-steps/s of every kind (and VMAS when installed) at batch size B: ``runs`` rounds,
+    each timing one window of ``seconds`` per env in turn, so that all of them share the
+    machine's state at that moment (medians over the rounds)."""
+    envs = {k: _Ours(k, B) for k in kinds if not (k.startswith("procedural")
+                                                   and B > max_procedural)}
+    if _has_vmas():
+        envs["vmas"] = _Vmas(B)
+    vals = {k: [] for k in envs}
+    for _ in range(runs):
+        for k, env in envs.items():
+            vals[k].append(env.window(seconds))
+    for k, env in envs.items():
+        if k != "vmas":
+            env.close()
+    return {k: statistics.median(v) for k, v in vals.items()}
 
 
 def single_env_overhead(steps: int = 300) -> float:
@@ -131,18 +162,10 @@ def main(argv=None) -> None:
                    help="largest procedural batch (its reset draws B scenarios, ~20-70 ms each)")
     args = p.parse_args(argv)
     rows = []
-    jobs = [(k, B) for B in args.batches for k in args.kinds + ["vmas"]]
-    for kind, B in tqdm(jobs, desc="bench_vector"):
-        if kind == "vmas":
-            vals = [time_vmas(B, args.seconds) for _ in range(args.runs)]
-            if vals[0] is None:
-                continue
-            rows.append((kind, B, statistics.median(vals), None))
-            continue
-        if kind.startswith("procedural") and B > args.max_procedural:
-            continue
-        vals = time_ours(kind, B, args.seconds, args.runs)
-        rows.append((kind, B, statistics.median(vals), bytes_per_env(kind, B)))
+    for B in tqdm(args.batches, desc="bench_vector"):
+        speeds = time_batch(args.kinds, B, args.seconds, args.runs, args.max_procedural)
+        for kind, v in speeds.items():
+            rows.append((kind, B, v, None if kind == "vmas" else bytes_per_env(kind, B)))
     print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}")
     vmas_at = {B: v for k, B, v, _ in rows if k == "vmas"}
     for kind, B, v, mem in rows:
