@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from nmm_envs.task.geometry import formation_detections, signed_distance_to_boxes
-from nmm_envs.task.score_kernel import graph_terms
+from nmm_envs.task.score_kernel import step_terms
 
 
 @pytest.mark.parametrize("n", [1, 2, 5])
@@ -24,7 +24,15 @@ def test_graph_terms_equal_the_pairwise_formulas(n):
     adj = (adj | adj.transpose(0, 2, 1)) & ~np.eye(n, dtype=bool)
     adj[0] = False  # an env without edges
     edges = np.triu(adj, 1)
-    sync_i, sync_max, sync_sq, gap_sum, gap_sq = graph_terms(diff, sm, sb, adj, edges)
+    # the graph terms of the step score: references = the errors, states = 0
+    zero, z = np.zeros((B, n, 2)), np.zeros((B, n))
+    t = step_terms([zero] * 4, list(diff.transpose(1, 0, 2, 3)), sm, sb, adj, edges,
+                   z.astype(bool), zero, np.zeros((B, n, 4)), z, np.ones(8), 400.0,
+                   np.zeros((B, 3)), np.ones(B, bool), z, zero, np.zeros((B, 2)), np.ones(B),
+                   np.ones(B), False)
+    env = t["env"]
+    sync_i, sync_max, sync_sq = t["sync"], env["sync_max"], env["sync_sq"]
+    gap_sum, gap_sq = env["gap_sum"], env["gap_sq"]
     dsm, dsb = sm[:, :, None] - sm[:, None, :], sb[:, :, None] - sb[:, None, :]
     np.testing.assert_allclose(sync_i, np.sum(adj * (dsm**2 + dsb**2), axis=2), atol=1e-12)
     np.testing.assert_allclose(
@@ -132,8 +140,6 @@ def test_preview_nodes_equal_compose_nodes():
 
 @pytest.mark.parametrize("terminate", [False, True])
 def test_step_terms_equal_the_reward_formulas(terminate):
-    from nmm_envs.task.score_kernel import step_terms
-
     rng = np.random.default_rng(7)
     B, n = 6, 4
     own = [rng.normal(size=(B, n, 2)) for _ in range(4)]
@@ -176,13 +182,14 @@ def test_step_terms_equal_the_reward_formulas(terminate):
     np.testing.assert_allclose(t["rows"], rows, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(t["rewards"], rows.sum(0), rtol=1e-13, atol=1e-15)
     assert delivered[0] and not delivered[2]
-    np.testing.assert_array_equal(t["env"][2], delivered)
-    np.testing.assert_array_equal(t["env"][3], failure)
+    np.testing.assert_array_equal(t["env"]["delivered"], delivered)
+    np.testing.assert_array_equal(t["env"]["failure"], failure)
     gap = [held_at(b) - own[0][b].mean(0) for b in range(B)]
-    np.testing.assert_allclose(t["env"][1], np.linalg.norm(gap, axis=-1), rtol=1e-12)
-    np.testing.assert_allclose(t["env"][4:7], [force.max(1), peak.max(1),
-                                               np.abs(actions).max((1, 2))])
-    np.testing.assert_array_equal(t["env"][7], collided.sum(1))
+    np.testing.assert_allclose(t["env"]["centroid_gap"], np.linalg.norm(gap, axis=-1),
+                               rtol=1e-12)
+    np.testing.assert_allclose([t["env"][k] for k in ("peak_force", "peak_grasp", "peak_u")],
+                               [force.max(1), peak.max(1), np.abs(actions).max((1, 2))])
+    np.testing.assert_array_equal(t["env"]["colliding"], collided.sum(1))
 
 
 def test_advance_sigmas_is_eq27_on_both_structures():

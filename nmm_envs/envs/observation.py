@@ -177,12 +177,9 @@ class ObservationLayout:
         return out
 
     def _neighbours(self, s: BatchState, adjacency: np.ndarray):
-        """Which robot fills each neighbour slot (B, n, M) and the slot's mask (B, n, M)."""
+        """Which robot fills each of the ``neighbour_slots`` slots (B, n, M) and the slot's mask
+        (B, n, M). (Without ``neighbour_slots`` the fill kernel reads the graph itself.)"""
         B, n = adjacency.shape[:2]
-        if self.neighbour_slots is None:  # every other robot, in index order
-            idx = np.broadcast_to(self._others, (B, n, n - 1))
-            mask = np.take_along_axis(adjacency, idx, axis=2).astype(np.float64)
-            return idx, mask
         # graph neighbours, nearest first (EE distance; ties by index), padded with masked slots
         gap = s.ee_pos[:, None, :, :] - s.ee_pos[:, :, None, :]
         dist = np.where(adjacency, np.hypot(gap[..., 0], gap[..., 1]), np.inf)

@@ -1,4 +1,4 @@
-"""The transport task's per-step score terms as compiled loops (numba): the one home of their
+"""The transport task's per-step score terms as one compiled loop (numba): the one home of their
 formulas (:meth:`~.transport.TransportTask._score` owns what they mean and how they combine).
 
 Pairwise (graph) terms, for every env and pair of robots: the path-parameter differences
@@ -6,11 +6,11 @@ Pairwise (graph) terms, for every env and pair of robots: the path-parameter dif
 ``sum_j a_ij (dsm^2 + dsb^2)``, and over the graph's edges ``i < j`` the largest
 ``max(|dsm|, |dsb|)``, the sum of ``dsm^2 + dsb^2``, and the formation gaps
 ``|e_j - e_i|`` of the position errors ``e = reference - position`` (EEs and bases), summed
-and summed squared (:func:`graph_terms`).
+and summed squared.
 
-Per agent and per env (:func:`step_terms`): the squared errors of EE/base position and velocity
-against the references, the internal-force norm, the collision flag, the seven reward terms of
-:data:`~.outcome.REWARD_TERMS` and their sum, delivery and failure, and the step's metrics.
+Per agent and per env: the squared errors of EE/base position and velocity against the
+references, the internal-force norm, the seven reward terms of :data:`~.outcome.REWARD_TERMS`
+and their sum, delivery and failure, and the step's metrics (:func:`step_terms`).
 """
 
 from __future__ import annotations
@@ -20,43 +20,20 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["graph_terms", "step_terms"]
+__all__ = ["ENV_TERMS", "step_terms"]
 
-
-def graph_terms(diff, sigma_ee, sigma_base, adjacency, edges):
-    """The pairwise score terms of B envs.
-
-    Parameters
-    ----------
-    diff : ndarray (B, k >= 2, n, 2)
-        Reference minus state; rows 0 and 1 are the EE and base position errors, m.
-    sigma_ee, sigma_base : ndarray (B, n)
-        Path parameters.
-    adjacency : ndarray (B, n, n) of bool
-        The communication graph.
-    edges : ndarray (B, n, n) of bool
-        Its edges ``i < j``.
-
-    Returns
-    -------
-    sync_i : ndarray (B, n)
-        ``sum_j a_ij (dsm^2 + dsb^2)``.
-    sync_max, sync_sq, gap_sum, gap_sq : ndarray (B,)
-        Over the edges: the largest ``max(|dsm|, |dsb|)`` (0 without edges), the sum of
-        ``dsm^2 + dsb^2``, the sum of the formation gaps (m) and of their squares (m^2).
-    """
-    B, n = sigma_ee.shape
-    sync_i = np.zeros((B, n))
-    out = np.zeros((4, B))
-    _kernel(np.ascontiguousarray(diff, np.float64), np.ascontiguousarray(sigma_ee, np.float64),
-            np.ascontiguousarray(sigma_base, np.float64),
-            np.ascontiguousarray(adjacency, np.bool_), np.ascontiguousarray(edges, np.bool_),
-            sync_i, out)
-    return sync_i, out[0], out[1], out[2], out[3]
+ENV_TERMS = (
+    "sync_max", "sync_sq", "gap_sum", "gap_sq",  # graph terms over the edges
+    "object_to_end", "centroid_gap", "delivered", "failure",
+    "peak_force", "peak_grasp", "peak_u", "colliding",
+    "mean_sq_ee", "mean_sq_base", "mean_sq_ee_vel", "mean_sq_base_vel", "saturation",
+)
+"""Names of :func:`step_terms`' per-env outputs, in the order the kernel writes them."""
 
 
 @numba.njit(nogil=True, inline="always")
 def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - compiled
+    """Env b's graph terms: ``sync_i[b]`` and ``out[0:4, b]`` (the first four ENV_TERMS)."""
     n = sm.shape[1]
     for i in range(n):
         acc = 0.0
@@ -78,12 +55,6 @@ def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - 
         sync_i[b, i] = acc
 
 
-@numba.njit(nogil=True)
-def _kernel(diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - compiled
-    for b in range(sm.shape[0]):
-        _env_graph(b, diff, sm, sb, adj, edges, sync_i, out)
-
-
 def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
                clipped, weights, force_limit, pose, intact, peak_grasp, ee_off, end, tol,
                sigma_end, terminate_on_collision):
@@ -96,7 +67,7 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     sigma_ee, sigma_base : ndarray (B, n)
         The references' path parameters.
     adjacency, edges : ndarray (B, n, n) of bool
-        See :func:`graph_terms`.
+        The communication graph and its edges ``i < j``.
     collided : ndarray (B, n) of bool
         Robot touched an obstacle or another base.
     internal : ndarray (B, n, 2)
@@ -119,26 +90,30 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     Returns
     -------
     dict of ndarrays
-        ``sq`` (4, B, n) squared errors, ``force`` (B, n), ``rows`` (7, B, n) reward terms,
-        ``rewards`` (B, n), ``graph`` (4, B) (:func:`graph_terms`' env outputs), ``env`` (13, B):
-        object_to_end, centroid gap, delivered, failure code, the largest internal force,
-        grasp force and |action| of the step, the number of colliding robots, the team means
-        of the four squared errors and the mean fraction of clipped action components.
+        ``sq`` (4, B, n) squared errors, ``sync`` (B, n) each agent's synchronisation penalty,
+        ``force`` (B, n) internal-force norms, ``rows`` (7, B, n) reward terms, ``rewards``
+        (B, n) and ``env``: a dict of (B,) arrays named :data:`ENV_TERMS` -- the graph terms,
+        object_to_end (m), the held point's gap to the EE centroid (m), delivered (0/1), the
+        failure code, the step's largest internal force, grasp force and |action|, the number
+        of colliding robots, the team means of the four squared errors and the mean fraction
+        of clipped action components.
     """
     B, n = sigma_ee.shape
-    out = dict(sq=np.empty((4, B, n)), force=np.empty((B, n)), rows=np.empty((7, B, n)),
-               rewards=np.empty((B, n)), graph=np.zeros((4, B)), env=np.empty((13, B)))
+    out = dict(sq=np.empty((4, B, n)), sync=np.empty((B, n)), force=np.empty((B, n)),
+               rows=np.empty((7, B, n)), rewards=np.empty((B, n)))
+    env = np.zeros((len(ENV_TERMS), B))  # the graph rows accumulate
     _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
           clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
-          sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), np.empty((B, n)),
-          out["sq"], out["force"], out["rows"], out["rewards"], out["graph"], out["env"])
+          sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), out["sync"],
+          out["sq"], out["force"], out["rows"], out["rewards"], env)
+    out["env"] = dict(zip(ENV_TERMS, env, strict=True))
     return out
 
 
 @numba.njit(nogil=True)
 def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, internal, actions,
           clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end, term_col,
-          diff, sync_i, sq, force, rows, rewards, graph, env):  # pragma: no cover - compiled
+          diff, sync_i, sq, force, rows, rewards, env):  # pragma: no cover - compiled
     B, n = sm.shape
     for b in range(B):
         for i in range(n):
@@ -154,7 +129,7 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
                 if k < 2:
                     diff[b, k, i, 0], diff[b, k, i, 1] = dx, dy
                 sq[k, b, i] = dx * dx + dy * dy
-        _env_graph(b, diff, sm, sb, adj, edges, sync_i, graph)
+        _env_graph(b, diff, sm, sb, adj, edges, sync_i, env)
         # the object's state: held point, distance to the end, delivery and failure
         c, s = math.cos(pose[b, 2]), math.sin(pose[b, 2])
         hx = hy = mx = my = 0.0
@@ -200,9 +175,9 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
             rewards[b, i] = r0 + r1 + r2 + r3 + r4 + r5 + terminal
             top_f = max(top_f, f)
             top_g = max(top_g, peak_grasp[b, i])
-        env[0, b] = to_end
-        env[1, b] = math.hypot(hx / n - mx / n, hy / n - my / n)
-        env[2, b], env[3, b] = delivered, failure
-        env[4, b], env[5, b], env[6, b], env[7, b] = top_f, top_g, top_u, hits
-        env[8, b], env[9, b], env[10, b], env[11, b] = e0 / n, e1 / n, e2 / n, e3 / n
-        env[12, b] = clip_sum / n
+        env[4, b] = to_end  # ENV_TERMS order
+        env[5, b] = math.hypot(hx / n - mx / n, hy / n - my / n)
+        env[6, b], env[7, b] = delivered, failure
+        env[8, b], env[9, b], env[10, b], env[11, b] = top_f, top_g, top_u, hits
+        env[12, b], env[13, b], env[14, b], env[15, b] = e0 / n, e1 / n, e2 / n, e3 / n
+        env[16, b] = clip_sum / n

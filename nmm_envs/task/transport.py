@@ -155,7 +155,6 @@ class TransportTask:
         self.adjacency = np.zeros((B, n, n), dtype=bool)
         self._edges = self.adjacency.copy()
         self._n_edges = z.copy()
-        self._base_radius = z.copy()
         self._refs = None
         self.reset_envs(np.arange(B), scenarios)
 
@@ -185,7 +184,6 @@ class TransportTask:
         adj = sc.adjacency
         self.adjacency[b] = adj
         self._edges[b] = np.triu(adj, 1)
-        self._base_radius[b] = float(np.hypot(sc.base_offsets[:, 0], sc.base_offsets[:, 1]).max())
         self._n_edges[b] = self._edges[b].sum()
         self.obstacles.set(b, sc.obstacles)
 
@@ -198,8 +196,7 @@ class TransportTask:
                 raise ValueError("reset_envs needs one scenario per env index")
             for name in ("_ee_off", "_base_off", "_sigma_end", "_v_s", "_gamma", "_w_pos",
                          "_w_vel", "_tr_a", "_tr_b", "_tr_L", "_range", "_tol", "_u_max",
-                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges",
-                         "_base_radius"):
+                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges"):
                 setattr(self, name, getattr(self, name).copy())
             for b, sc in zip(index, scenarios, strict=True):
                 self._load(int(b), sc)
@@ -348,28 +345,28 @@ class TransportTask:
             s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
             self.terminate_on_collision)
         sq, force, env = t["sq"], t["force"], t["env"]
-        sync_error, sync_sq, gap_sum, gap_sq = t["graph"]
         err = np.sqrt(sq)
         denom = np.maximum(2.0 * self._n_edges, 1.0)
-        delivered, failure = env[2] > 0, env[3].astype(np.int64)
+        delivered, failure = env["delivered"] > 0, env["failure"].astype(np.int64)
         sat = clipped / actions.shape[2]
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
-        shared = dict(sync_error=sync_error, formation_error=gap_sum / denom,
-                      formation_scale=refs.scale, object_to_end=env[0],
-                      object_centroid_gap=env[1])
+        shared = dict(sync_error=env["sync_max"], formation_error=env["gap_sum"] / denom,
+                      formation_scale=refs.scale, object_to_end=env["object_to_end"],
+                      object_centroid_gap=env["centroid_gap"])
         acc, acc_i = self._acc, self._acc_int
-        for j, key in enumerate(("ee_err", "base_err", "ee_vel_err", "base_vel_err")):
-            acc[key] = acc[key] + env[8 + j]
-        acc["sync_err"] = acc["sync_err"] + sync_sq / denom
-        acc["formation_err"] = acc["formation_err"] + gap_sq / denom
-        acc["saturation"] = acc["saturation"] + env[12]
-        acc["peak_force"] = np.maximum(acc["peak_force"], env[4])
-        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], env[5])
-        acc["peak_u"] = np.maximum(acc["peak_u"], env[6] * self._u_max)
+        for key, term in (("ee_err", "mean_sq_ee"), ("base_err", "mean_sq_base"),
+                          ("ee_vel_err", "mean_sq_ee_vel"), ("base_vel_err", "mean_sq_base_vel")):
+            acc[key] = acc[key] + env[term]
+        acc["sync_err"] = acc["sync_err"] + env["sync_sq"] / denom
+        acc["formation_err"] = acc["formation_err"] + env["gap_sq"] / denom
+        acc["saturation"] = acc["saturation"] + env["saturation"]
+        acc["peak_force"] = np.maximum(acc["peak_force"], env["peak_force"])
+        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], env["peak_grasp"])
+        acc["peak_u"] = np.maximum(acc["peak_u"], env["peak_u"] * self._u_max)
         acc_i["count"] = acc_i["count"] + 1
-        acc_i["collision_steps"] = acc_i["collision_steps"] + (env[7] > 0)
+        acc_i["collision_steps"] = acc_i["collision_steps"] + (env["colliding"] > 0)
         acc_i["collision_substeps"] = acc_i["collision_substeps"] + c.substeps
         return StepOutcome(t["rewards"], t["rows"], per_agent, shared, delivered | (failure > 0),
                            delivered, failure)
