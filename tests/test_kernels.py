@@ -274,3 +274,25 @@ def test_served_references_equal_baseline_then_nodes(which_kind):
     np.testing.assert_array_equal(phi, b.phi)
     want = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
     np.testing.assert_allclose(nodes, want, rtol=1e-14, atol=1e-15)
+
+
+def test_formation_schedule_counts_up_on_detections_and_down_otherwise():
+    from nmm_envs.task.reference_kernel import formation_schedule
+
+    rng = np.random.default_rng(3)
+    R, H, T = 40, 6, 0.1
+    L = rng.integers(1, 6, R).astype(float)
+    count = rng.integers(0, 6, R).clip(0, L.astype(int))
+    near = rng.random((R, H + 1)) < 0.5
+    near[:5] = False  # envs without detections step down to 0
+    a, b = rng.uniform(0.5, 1.5, R), rng.uniform(0.0, 0.6, R)
+    scales, rates = formation_schedule(count, near, L, a, b, T)
+    c = count.copy()
+    expect = [a * (1 - b * np.clip(c, 0, L) / L)]
+    for j in range(H + 1):
+        c = np.where(near[:, j], np.minimum(c + 1, L), np.maximum(c - 1, 0)).astype(int)
+        expect.append(a * (1 - b * np.clip(c, 0, L) / L))
+    expect = np.stack(expect, axis=1)  # (R, H + 2)
+    np.testing.assert_array_equal(scales, expect[:, :-1])
+    np.testing.assert_allclose(rates, np.diff(expect, axis=1) / T, rtol=1e-15)
+    assert (scales[:5, -1] == a[:5] * (1 - b[:5] * np.clip(count[:5] - H, 0, None) / L[:5])).all()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from gymnasium.utils import seeding
 
@@ -27,6 +28,26 @@ from .backends import get_backend
 from .observation import ObservationLayout
 
 __all__ = ["CoreConfig", "TransportCore", "check_int"]
+
+
+@numba.njit(nogil=True)
+def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no cover - compiled
+    """Normalised actions (B, n, 4) clipped to [-1, 1] into ``applied``, the number of clipped
+    components per agent into ``clipped`` (B, n), and the commands ``applied * u_max[b]``
+    (m/s^2) split into ``u_task`` (components 0, 1) and ``u_null`` (2, 3)."""
+    for b in range(raw.shape[0]):
+        for i in range(raw.shape[1]):
+            c = 0
+            for d in range(4):
+                x = raw[b, i, d]
+                y = min(max(x, -1.0), 1.0)
+                c += y != x
+                applied[b, i, d] = y
+                if d < 2:
+                    u_task[b, i, d] = y * u_max[b]
+                else:
+                    u_null[b, i, d - 2] = y * u_max[b]
+            clipped[b, i] = c
 
 
 def check_int(name: str, value, low: int, allow_none: bool = False):
@@ -180,11 +201,13 @@ class TransportCore:
 
     def step(self, raw: np.ndarray):
         """Advance every env with validated actions (B, n, 4); (outcome, truncated, clipped)."""
-        applied = np.clip(raw, -1.0, 1.0)
-        clipped = np.sum(applied != raw, axis=2)
-        u = applied * self._u_max[:, None, None]
+        B, n = raw.shape[:2]
+        applied, clipped = np.empty((B, n, 4)), np.empty((B, n), dtype=np.int64)
+        u_task, u_null = np.empty((B, n, 2)), np.empty((B, n, 2))
+        _apply_actions(np.ascontiguousarray(raw, dtype=np.float64), self._u_max, applied,
+                       clipped, u_task, u_null)
         prev = self.state
-        self.state = self.world.step(u[..., :2], u[..., 2:])
+        self.state = self.world.step(u_task, u_null)
         self.cycles = self.cycles + 1
         outcome = self.task.advance(prev, self.state, applied, clipped)
         truncated = (self.cycles >= self._max_cycles) & ~outcome.terminated

@@ -148,11 +148,10 @@ class ObservationLayout:
         time_left : ndarray (B,)
         """
         B, n = s.ee_pos.shape[:2]
-        out = np.zeros((B, n, self.size), dtype=np.float32)  # values are rounded once, here
+        out = np.empty((B, n, self.size), dtype=np.float32)  # values are rounded once, here
         if n > 1 and self.neighbour_rows and self.neighbour_slots is None:
             # every other robot in index order: the kernel reads the graph itself
-            idx = np.broadcast_to(self._others, (1, n, n - 1))
-            mask, by_graph = np.ascontiguousarray(adjacency, dtype=np.float64), True  # (B, n, n)
+            idx, mask, by_graph = self._others[None], adjacency, True  # (1, n, n-1), (B, n, n)
         elif n > 1 and self.neighbour_rows:
             idx, mask = self._neighbours(s, adjacency)  # (B, n, M) each
             by_graph = False
@@ -167,7 +166,7 @@ class ObservationLayout:
               f64(s.heading), f64(s.arm_angles), f64(e.pos), f64(e.vel), f64(e.acc), f64(ep.pos),
               f64(ep.vel), f64(b.pos), f64(b.vel), f64(b.acc), f64(bp.pos), f64(bp.vel),
               f64(refs.sigma_ee), f64(refs.sigma_base), f64(refs.scale),
-              f64(time_left), f64(idx, dtype=np.int64), f64(mask), by_graph,
+              f64(time_left), f64(idx, dtype=np.int64), np.asarray(mask), by_graph,
               f64(s.object_pose), f64(s.object_vel), f64(s.internal_force),
               f64(s.grasp_force), f64(s.grasp_intact, dtype=np.bool_))
         if self.K and obstacles.valid.any():
@@ -235,13 +234,14 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
           ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base, scale,
           time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force, intact
           ):  # pragma: no cover - compiled
-    """Every field but ``obstacles`` into ``out`` (B, n, size); ``starts`` in field order.
-    ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and ``nb_mask`` the graph
-    (B, n, n); otherwise both are per env and slot (B, n, M)."""
+    """Every field into ``out`` (B, n, size), ``obstacles`` as empty slots (zeros); ``starts``
+    in field order. ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and
+    ``nb_mask`` the graph (B, n, n); otherwise both are per env and slot (B, n, M); a mask is
+    1/0 (float) or bool."""
     B, n = ee_pos.shape[0], ee_pos.shape[1]
     H, k, M = ep_pos.shape[1], arm.shape[2], nb_idx.shape[2]
     (o_ee, o_eev, o_b, o_bv, o_h, o_arm, o_erp, o_erv, o_era, o_brp, o_brv, o_bra, o_sig,
-     o_sc, o_tl, o_nb, _o_ob, o_obj, o_gr) = starts
+     o_sc, o_tl, o_nb, o_ob, o_obj, o_gr) = starts
     for e in range(B):
         yaw = obj_pose[e, 2]
         cy, sy = math.cos(yaw), math.sin(yaw)
@@ -276,9 +276,9 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
             for m in range(M):
                 if by_graph:  # slot m holds robot j; its mask is the graph's a_ij
                     j = nb_idx[0, i, m]
-                    w = nb_mask[e, i, j]
+                    w = 1.0 if nb_mask[e, i, j] else 0.0
                 else:
-                    w = nb_mask[e, i, m]
+                    w = 1.0 if nb_mask[e, i, m] else 0.0
                     j = nb_idx[e, i, m]
                 at = o_nb + 11 * m  # NEIGHBOUR_FIELDS order
                 out[e, i, at] = w * w
@@ -289,6 +289,8 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
                     out[e, i, at + 7 + d] = base_vel[e, j, d] * w
                 out[e, i, at + 9] = sig_ee[e, j] * w
                 out[e, i, at + 10] = sig_base[e, j] * w
+            for q in range(o_ob, o_obj):  # the obstacle slots start empty
+                out[e, i, q] = 0.0
             out[e, i, o_obj + 2] = cy
             out[e, i, o_obj + 3] = sy
             for d in range(3):

@@ -283,7 +283,7 @@ class BatchIdealWorld:
                 t_u, env_t = np.unique(t0, return_inverse=True)
                 dist_pos = dist_model.integrals(t_u[None, :], s[:, None])[1][:, env_t]
         self._reach_flag, self.out_of_reach = reach_flags(
-            x_m - x_b, v_m - v_b, u_t - u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
+            x_m, x_b, v_m, v_b, u_t, u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
         B, n = self.num_envs, self.n_robots
         self._heading = heading_step(self._heading.reshape(-1), v_b.reshape(-1, 2),
@@ -381,10 +381,11 @@ def _commands(value, shape: tuple, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array of shape {shape}: {exc}") from None
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        b, i = np.nonzero(bad.any(axis=2))
-        raise ValueError(f"{name} contains NaN or inf in env {int(b[0])}, robot {int(i[0])}")
+    if not math.isfinite(arr.sum()):  # one pass; a sum that overflows is checked entry-wise
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            b, i = np.nonzero(bad.any(axis=2))
+            raise ValueError(f"{name} contains NaN or inf in env {int(b[0])}, robot {int(i[0])}")
     return arr
 
 

@@ -14,13 +14,16 @@ import numpy as np
 __all__ = ["reach_flags"]
 
 
-def reach_flags(rel0, rel_vel, rel_acc, dist_pos, samples, reach_sq, max_reach_sq):
+def reach_flags(ee_pos, base_pos, ee_vel, base_vel, u_task, u_null, dist_pos, samples, reach_sq,
+                max_reach_sq):
     """Which robots left the arm's well-conditioned reach, or its maximal reach, in a period.
 
     Parameters
     ----------
-    rel0, rel_vel, rel_acc : ndarray (B, n, 2)
-        ``X_m - X_b`` (m), ``V_m - V_b`` (m/s) and ``u_m - u_nb`` (m/s^2) at the start.
+    ee_pos, base_pos, ee_vel, base_vel : ndarray (B, n, 2)
+        X_m, X_b (m) and their velocities (m/s) at the start.
+    u_task, u_null : ndarray (B, n, 2)
+        The period's commands u_m, u_nb, m/s^2.
     dist_pos : ndarray (S, B, 2) or None
         The disturbance's position integral at the samples (m), or None.
     samples : ndarray (S,)
@@ -35,20 +38,21 @@ def reach_flags(rel0, rel_vel, rel_acc, dist_pos, samples, reach_sq, max_reach_s
     flag, out : ndarray (B, n) of bool
         Outside ``reach_sq`` at any sample; beyond the maximal reach at any sample.
     """
-    B, n = rel0.shape[:2]
-    flag = np.zeros((B, n), dtype=np.bool_)
-    out = np.zeros((B, n), dtype=np.bool_)
-    dist = np.zeros((0, B, 2)) if dist_pos is None else np.ascontiguousarray(dist_pos, float)
-    _kernel(np.ascontiguousarray(rel0, float), np.ascontiguousarray(rel_vel, float),
-            np.ascontiguousarray(rel_acc, float), dist, np.ascontiguousarray(samples, float),
-            float(reach_sq[0]), float(reach_sq[1]), float(max_reach_sq), flag, out)
+    B, n = np.shape(ee_pos)[:2]
+    flag = np.empty((B, n), dtype=np.bool_)
+    out = np.empty((B, n), dtype=np.bool_)
+    f = np.ascontiguousarray
+    dist = np.zeros((0, B, 2)) if dist_pos is None else f(dist_pos, float)
+    _kernel(f(ee_pos, float), f(base_pos, float), f(ee_vel, float), f(base_vel, float),
+            f(u_task, float), f(u_null, float), dist, f(samples, float), float(reach_sq[0]),
+            float(reach_sq[1]), float(max_reach_sq), flag, out)
     return flag, out
 
 
 @numba.njit(nogil=True)
-def _kernel(rel0, rel_vel, rel_acc, dist, samples, lo, hi, top, flag, out
+def _kernel(x_m, x_b, v_m, v_b, u_m, u_b, dist, samples, lo, hi, top, flag, out
             ):  # pragma: no cover - compiled
-    B, n = rel0.shape[0], rel0.shape[1]
+    B, n = x_m.shape[0], x_m.shape[1]
     N = B * n
     # the samples are the outer loop and the robots the inner one (vectorised, on copies in
     # structure-of-arrays form): the smallest and largest squared distance of every robot over
@@ -58,9 +62,9 @@ def _kernel(rel0, rel_vel, rel_acc, dist, samples, lo, hi, top, flag, out
     for b in range(B):
         for i in range(n):
             m = b * n + i
-            px[m], py[m] = rel0[b, i, 0], rel0[b, i, 1]
-            vx[m], vy[m] = rel_vel[b, i, 0], rel_vel[b, i, 1]
-            ax[m], ay[m] = rel_acc[b, i, 0], rel_acc[b, i, 1]
+            px[m], py[m] = x_m[b, i, 0] - x_b[b, i, 0], x_m[b, i, 1] - x_b[b, i, 1]
+            vx[m], vy[m] = v_m[b, i, 0] - v_b[b, i, 0], v_m[b, i, 1] - v_b[b, i, 1]
+            ax[m], ay[m] = u_m[b, i, 0] - u_b[b, i, 0], u_m[b, i, 1] - u_b[b, i, 1]
     smallest, largest = np.full(N, np.inf), np.full(N, -np.inf)
     live = dist.shape[0] > 0
     dx, dy = np.zeros(N), np.zeros(N)

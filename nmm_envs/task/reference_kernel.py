@@ -19,7 +19,7 @@ import numpy as np
 from .baseline_kernel import POLYLINE, SINE, kernel_args, state_point
 from .node_kernel import node_point
 
-__all__ = ["served_references"]
+__all__ = ["formation_schedule", "served_references"]
 
 
 def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, base_off,
@@ -62,6 +62,51 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     return sig, phi, nodes
+
+
+def formation_schedule(count, near, L, a, b, T: float):
+    """The base formation's uniform scale and its rate at the served steps (eq. 26's schedule).
+
+    The transform's count steps up (to at most ``L``) at every step with a detection and down
+    (to at least 0) at every other: ``c_0 = count``, ``c_{j+1} = min(c_j + 1, L)`` if
+    ``near[:, j]`` else ``max(c_j - 1, 0)``; the scale is ``Y_j = a (1 - b clip(c_j, 0, L) / L)``
+    and its rate ``(Y_{j+1} - Y_j) / T``.
+
+    Parameters
+    ----------
+    count : ndarray (R,) of int
+        The transform's count now.
+    near : ndarray (R, H + 1) of bool
+        Detections at the served steps.
+    L, a, b : ndarray (R,)
+        The transform's steps to the full shrink, its scale and its shrink fraction.
+    T : float
+        Control period, s.
+
+    Returns
+    -------
+    scales, rates : ndarray (R, H + 1)
+        Y (1) and dY/dt (1/s) at steps k .. k + H.
+    """
+    R, M = np.shape(near)
+    scales, rates = np.empty((R, M)), np.empty((R, M))
+    f = np.ascontiguousarray
+    _schedule(f(count, np.int64), f(near, np.bool_), f(L, np.float64), f(a, np.float64),
+              f(b, np.float64), float(T), scales, rates)
+    return scales, rates
+
+
+@numba.njit(nogil=True, error_model="numpy")
+def _schedule(count, near, L, a, b, T, scales, rates):  # pragma: no cover - compiled
+    R, M = near.shape
+    for r in range(R):
+        c = count[r]
+        prev = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
+        for j in range(M):
+            c = int(min(c + 1.0, L[r])) if near[r, j] else max(c - 1, 0)
+            y = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
+            scales[r, j], rates[r, j] = prev, (y - prev) / T
+            prev = y
 
 
 def _served_for(kind: int):

@@ -62,7 +62,7 @@ from .outcome import (
     with_scale_matrix,
 )
 from .path_kernel import advance_sigmas
-from .reference_kernel import served_references
+from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
 from .score_kernel import step_terms
 from .virtual_structure import ReferenceState
@@ -258,31 +258,19 @@ class TransportTask:
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.any():
             near = self._detect(rows, sigma, step, end, valid)
-        counts = np.empty((R, H + 2), dtype=np.int64)
-        counts[:, 0] = self.count[rows]
-        L = self._tr_L[rows]
-        if near.any():
-            for j in range(H + 1):
-                c = counts[:, j]
-                counts[:, j + 1] = np.where(near[:, j], np.minimum(c + 1, L),
-                                            np.maximum(c - 1, 0))
-        else:  # nothing detected: every count steps down to 0
-            counts[:, 1:] = np.maximum(counts[:, :1] - np.arange(1, H + 2), 0)
-        scales = self._tr_a[rows][:, None] * (
-            1.0 - self._tr_b[rows][:, None] * np.clip(counts, 0, L[:, None]) / L[:, None]
-        )
-        rates = np.diff(scales, axis=1) / T  # (R, H + 1)
+        scales, rates = formation_schedule(self.count[rows], near, self._tr_L[rows],
+                                           self._tr_a[rows], self._tr_b[rows], T)  # (R, H + 1)
         ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
         compiled = self.baselines.compiled(rows)
         if compiled is not None:
             sig, phi, nodes = served_references(*compiled, sigma, step, end, rate, v_s, ee_off,
-                                                base_off, scales[:, : H + 1], rates)
+                                                base_off, scales, rates)
         else:
             sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                              end[:, None, None, None])  # (R, 2, H + 1, n)
             b = self.baselines.evaluate(sig, rows)
             phi = b.phi
-            nodes = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales[:, : H + 1], rates)
+            nodes = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
         ee, base = (ReferenceState(sig[:, k], *nodes[:, :, k], phi[:, k]) for k in (0, 1))
         cur, ahead = (slice(None), 0), (slice(None), slice(1, None))
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
