@@ -24,7 +24,12 @@ from nmm_envs.sim.geometry2d import (
     rects_overlap,
     segment_rect_distance,
 )
-from nmm_envs.sim.heading import heading_step, wrap_angles
+from nmm_envs.sim.heading import (
+    heading_direction,
+    heading_step,
+    heading_step_with_direction,
+    wrap_angles,
+)
 from nmm_envs.sim.ideal_contacts import batch_contacts
 from nmm_envs.sim.ideal_world import BatchIdealWorld
 from nmm_envs.sim.rigid_fit import fit_rigid_2d, rigid_velocity_2d, transform_points
@@ -165,6 +170,36 @@ def test_vectorised_heading_equals_the_scalar_recursion(scale):
             np.testing.assert_array_equal(got[:3], phi[:3])  # no motion, no turn
 
 
+@pytest.mark.parametrize("scale", [0.3, 60.0])
+def test_heading_with_kept_direction_equals_the_heading_step(scale):
+    """A world that keeps cos / sin of its headings gets the same headings, and the cos / sin
+    of the new ones exactly as computed from them (slow bases and the scalar path)."""
+    rng = np.random.default_rng(7)
+    N = 300
+    phi = wrap_angles(rng.uniform(-4, 4, N))
+    v, u = rng.normal(0, scale, (N, 2)), rng.normal(0, scale, (N, 2))
+    got, direction = heading_step_with_direction(phi, heading_direction(phi), v, u, 0.1, 0.25, 24)
+    np.testing.assert_array_equal(got, heading_step(phi, v, u, 0.1, 0.25, 24, wrap=True))
+    np.testing.assert_array_equal(direction, heading_direction(got))
+    np.testing.assert_array_equal(direction[:, 0], [math.cos(x) for x in got])
+    np.testing.assert_array_equal(direction[:, 1], [math.sin(x) for x in got])
+    with pytest.raises(ValueError, match="direction must have shape"):
+        heading_step_with_direction(phi, np.zeros((N, 3)), v, u, 0.1, 0.25, 24)
+
+
+def test_ideal_world_keeps_the_direction_of_its_headings():
+    w, rng = _world(B=6)
+    for t in range(40):
+        st = w.step(rng.normal(0, 2, (6, 3, 2)), rng.normal(0, 2, (6, 3, 2)))
+        if t == 20:
+            ee = GP + rng.normal(0, 0.02, (3, 2))
+            init = TeamInit(ee, ee + 0.5 * np.array([[0, 1], [-1, 0], [0, -1.0]]),
+                            np.array([3.5, -7.0, 0.2]))  # headings outside (-pi, pi] too
+            st = w.reset_envs([1, 4], [w.config] * 2, [init] * 2)
+    np.testing.assert_array_equal(st.heading_dir, heading_direction(st.heading))
+    assert st.env(0).heading.shape == (3,)  # the single-env read-out has no such field
+
+
 def test_heading_of_a_single_robot_and_of_none():
     out = heading_step([0.3], [[0.2, -0.1]], [[1.0, 0.5]], 0.1, 0.25, 24)
     assert out.shape == (1,)
@@ -297,6 +332,7 @@ def _scramble(w, rng):
     w._base_pos = rng.uniform(-1.0, 1.0, (B, n, 2))
     w._base_vel = rng.normal(0, 0.5, (B, n, 2))
     w._heading = rng.uniform(-np.pi, np.pi, (B, n))
+    w._heading_dir = heading_direction(w._heading)
     w._ee_pos = w._base_pos + rng.uniform(-0.9, 0.9, (B, n, 2))
     w._ee_vel = rng.normal(0, 0.5, (B, n, 2))
     w._reach_flag = rng.uniform(size=(B, n)) < 0.2
@@ -422,8 +458,8 @@ def test_compiled_contacts_equal_a_direct_evaluation(arm):
     w.obstacles.__init__(w.num_envs)
     w._arm_mask, w._object_mask = w._arm_mask[..., :0], w._object_mask[:, :0]
     st = readout_kernel.derive(w, slice(None))
-    c = batch_contacts(w, slice(None), st["axle_pos"], w._heading, st["arm_angles"], w._ee_pos,
-                       w._base_pos, st["object_pose"], w._intact)
+    c = batch_contacts(w, slice(None), st["axle_pos"], w._heading, w._heading_dir,
+                       st["arm_angles"], w._ee_pos, w._base_pos, st["object_pose"], w._intact)
     assert not (c.base_obstacle.any() or c.arm_obstacle.any() or c.object_obstacle.any())
 
 

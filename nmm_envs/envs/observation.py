@@ -12,7 +12,7 @@ name                      shape              content
 ``base_pos``              (2,)               own base look-ahead point X_b (absolute)
 ``base_vel``              (2,)               own base point velocity
 ``heading``               (2,)               cos, sin of the base heading
-``arm_angles``            (k,)               arm joint angles
+``arm_angles``            (k,)               arm joint angles, rad, wrapped to (-pi, pi]
 ``ee_ref_pos``            (H+1, 2)           EE reference now and H steps ahead, *minus* ee_pos
 ``ee_ref_vel``            (H+1, 2)           EE reference velocities, same steps
 ``ee_ref_acc``            (2,)               EE reference acceleration now
@@ -46,6 +46,7 @@ import numba
 import numpy as np
 
 from ..sim.batch_state import BatchState
+from ..sim.heading import wrap_angle
 from ..sim.ideal_contacts import PaddedObstacles
 from ..task.geometry import box_distance
 from ..task.transport import References
@@ -162,8 +163,10 @@ class ObservationLayout:
             return np.asarray(a, dtype=dtype)
 
         e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
+        hd = s.heading_dir  # cos, sin of the headings where the world keeps them
         _fill(out, self._starts, f64(s.ee_pos), f64(s.ee_vel), f64(s.base_pos), f64(s.base_vel),
-              f64(s.heading), f64(s.arm_angles), f64(e.pos), f64(e.vel), f64(e.acc), f64(ep.pos),
+              f64(s.heading), _NO_DIRECTION if hd is None else f64(hd), hd is not None,
+              f64(s.arm_angles), f64(e.pos), f64(e.vel), f64(e.acc), f64(ep.pos),
               f64(ep.vel), f64(b.pos), f64(b.vel), f64(b.acc), f64(bp.pos), f64(bp.vel),
               f64(refs.sigma_ee), f64(refs.sigma_base), f64(refs.scale),
               f64(time_left), f64(idx, dtype=np.int64), np.asarray(mask), by_graph,
@@ -191,6 +194,9 @@ class ObservationLayout:
         if M > n:
             mask[..., n:] = False
         return idx, mask.astype(np.float64)
+
+
+_NO_DIRECTION = np.zeros((1, 1, 2))
 
 
 @numba.njit(nogil=True)
@@ -230,14 +236,14 @@ def _obstacle_slots(out, start, k, points, centre, half, yaw, valid
 
 
 @numba.njit(nogil=True)
-def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, e_vel, e_acc,
-          ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base, scale,
-          time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force, intact
-          ):  # pragma: no cover - compiled
+def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm, e_pos,
+          e_vel, e_acc, ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base,
+          scale, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force,
+          intact):  # pragma: no cover - compiled
     """Every field into ``out`` (B, n, size), ``obstacles`` as empty slots (zeros); ``starts``
-    in field order. ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and
-    ``nb_mask`` the graph (B, n, n); otherwise both are per env and slot (B, n, M); a mask is
-    1/0 (float) or bool."""
+    in field order; ``hdir`` (B, n, 2) holds the headings' cos and sin if ``has_dir``.
+    ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and ``nb_mask`` the graph
+    (B, n, n); otherwise both are per env and slot (B, n, M); a mask is 1/0 (float) or bool."""
     B, n = ee_pos.shape[0], ee_pos.shape[1]
     H, k, M = ep_pos.shape[1], arm.shape[2], nb_idx.shape[2]
     (o_ee, o_eev, o_b, o_bv, o_h, o_arm, o_erp, o_erv, o_era, o_brp, o_brv, o_bra, o_sig,
@@ -264,11 +270,13 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, arm, e_pos, 
                     out[e, i, o_brv + 2 * (j + 1) + d] = bp_vel[e, j, i, d]
                 out[e, i, o_obj + d] = obj_pose[e, d] - ee_pos[e, i, d]
                 out[e, i, o_gr + d] = internal[e, i, d]
-            out[e, i, o_h] = math.cos(heading[e, i])
-            out[e, i, o_h + 1] = math.sin(heading[e, i])
+            if has_dir:
+                out[e, i, o_h], out[e, i, o_h + 1] = hdir[e, i, 0], hdir[e, i, 1]
+            else:
+                out[e, i, o_h] = math.cos(heading[e, i])
+                out[e, i, o_h + 1] = math.sin(heading[e, i])
             for j in range(k):
-                a = arm[e, i, j]
-                out[e, i, o_arm + j] = math.atan2(math.sin(a), math.cos(a))
+                out[e, i, o_arm + j] = wrap_angle(arm[e, i, j])
             out[e, i, o_sig] = sig_ee[e, i]
             out[e, i, o_sig + 1] = sig_base[e, i]
             out[e, i, o_sc] = scale[e]

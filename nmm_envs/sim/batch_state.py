@@ -68,6 +68,10 @@ class BatchState:
     (B, n, 2), ``grasp_intact`` (B,) bool, ``contacts`` :class:`BatchContacts`. Units as in
     ``TeamState``. A world may pass ``joint_vel`` as a callable: it is evaluated (once) when
     the field is first read, so batches that never read it do not pay for it.
+
+    One field has no ``TeamState`` counterpart: ``heading_dir`` (B, n, 2), the cos and sin of
+    ``heading`` (:func:`~.heading.heading_direction`) where the world keeps them (the ideal
+    backend), else None.
     """
 
     time: np.ndarray
@@ -90,6 +94,7 @@ class BatchState:
     torque_clipped: np.ndarray
     singular: np.ndarray
     peak_grasp_force: np.ndarray
+    heading_dir: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _freeze(self)
@@ -112,7 +117,8 @@ class BatchState:
 
     def env(self, b: int) -> TeamState:
         """The :class:`~.state.TeamState` of env ``b``."""
-        kw = {f.name: getattr(self, f.name)[b] for f in fields(self) if f.name != "contacts"}
+        kw = {f.name: getattr(self, f.name)[b] for f in fields(self)
+              if f.name not in ("contacts", "heading_dir")}
         kw["time"] = float(kw["time"])
         kw["grasp_intact"] = bool(kw["grasp_intact"])
         return TeamState(contacts=self.contacts.env(b), **kw)

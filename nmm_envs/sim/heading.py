@@ -22,7 +22,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["heading_step", "wrap_angles"]
+__all__ = ["heading_direction", "heading_step", "heading_step_with_direction", "wrap_angle",
+           "wrap_angles"]
 
 _TAYLOR_MAX = 2.5e-3  # |s2| up to which the sub-step exponential uses its Taylor series
 _BOUND = 2.4e-3  # what the routing bound must stay below (a margin for its rounding)
@@ -65,9 +66,60 @@ def heading_step(heading, base_vel, base_acc, duration: float, lookahead: float,
     v0 = np.ascontiguousarray(base_vel, dtype=float)
     u = np.ascontiguousarray(base_acc, dtype=float)
     out = np.empty_like(phi)
-    _heading_kernel(phi, v0, u, float(duration), float(lookahead), int(substeps), bool(wrap),
-                    out)
+    _heading_kernel(phi, _NO_DIRECTION, v0, u, float(duration), float(lookahead), int(substeps),
+                    bool(wrap), out, _NO_DIRECTION, False)
     return out
+
+
+def heading_step_with_direction(heading, direction, base_vel, base_acc, duration: float,
+                                lookahead: float, substeps: int):
+    """:func:`heading_step` (``wrap=True``) for a world that keeps the headings' cos and sin.
+
+    Parameters
+    ----------
+    heading : array (n,)
+        Initial headings, rad.
+    direction : array (n, 2)
+        Their cos and sin, exactly as :func:`heading_direction` gives them (they replace the
+        kernel's own evaluation, so the results are those of :func:`heading_step`).
+    base_vel, base_acc, duration, lookahead, substeps
+        As :func:`heading_step`.
+
+    Returns
+    -------
+    heading : ndarray (n,)
+        Headings at the end, wrapped to (-pi, pi], rad.
+    direction : ndarray (n, 2)
+        Their cos and sin (:func:`heading_direction` of them).
+    """
+    phi = np.ascontiguousarray(heading, dtype=float)
+    cs = np.ascontiguousarray(direction, dtype=float)
+    if cs.shape != phi.shape + (2,):
+        raise ValueError(f"direction must have shape {phi.shape + (2,)}, got {cs.shape}")
+    v0 = np.ascontiguousarray(base_vel, dtype=float)
+    u = np.ascontiguousarray(base_acc, dtype=float)
+    out, cs_out = np.empty_like(phi), np.empty_like(cs)
+    _heading_kernel(phi, cs, v0, u, float(duration), float(lookahead), int(substeps), True, out,
+                    cs_out, True)
+    return out, cs_out
+
+
+def heading_direction(heading) -> np.ndarray:
+    """cos and sin of headings (any shape (...)), as the compiled loops evaluate them:
+    (..., 2)."""
+    a = np.ascontiguousarray(heading, dtype=float)
+    out = np.empty(a.shape + (2,))
+    _direction_kernel(a.reshape(-1), out.reshape(-1, 2))
+    return out
+
+
+_NO_DIRECTION = np.zeros((0, 2))
+
+
+@numba.njit(nogil=True)
+def _direction_kernel(a, out):  # pragma: no cover - compiled
+    for i in range(a.shape[0]):
+        out[i, 0], out[i, 1] = math.cos(a[i]), math.sin(a[i])
 
 
 def wrap_angles(angle) -> np.ndarray:
@@ -80,8 +132,9 @@ def wrap_angles(angle) -> np.ndarray:
 
 
 @numba.njit(nogil=True)
-def _wrap_one(a):  # pragma: no cover - compiled
-    """One angle wrapped to (-pi, pi]."""
+def wrap_angle(a):  # pragma: no cover - compiled
+    """One angle wrapped to (-pi, pi] (compiled; :func:`wrap_angles` for arrays): an angle
+    already inside is returned as it is."""
     if a > -_PI and a <= _PI:
         return a
     return _PI - (_PI - a) % _TWO_PI  # numba's float % is Python's (and numpy's) floor mod
@@ -90,7 +143,7 @@ def _wrap_one(a):  # pragma: no cover - compiled
 @numba.njit(nogil=True)
 def _wrap_kernel(a, out):  # pragma: no cover - compiled
     for i in range(a.shape[0]):
-        out[i] = _wrap_one(a[i])
+        out[i] = wrap_angle(a[i])
 
 
 @numba.njit(nogil=True)
@@ -141,7 +194,9 @@ def _heading_one(p, vx, vy, ux, uy, duration, d, S):  # pragma: no cover - compi
 
 
 @numba.njit(nogil=True)
-def _heading_kernel(phi, v0, u, duration, d, S, wrap, out):  # pragma: no cover - compiled
+def _heading_kernel(phi, cs, v0, u, duration, d, S, wrap, out, cs_out, with_cs
+                    ):  # pragma: no cover - compiled
+    # with_cs: cs (N, 2) holds cos / sin of phi; those of the results go to cs_out
     N = phi.shape[0]
     h = duration / S
     k = h / (2.0 * d)
@@ -189,10 +244,16 @@ def _heading_kernel(phi, v0, u, duration, d, S, wrap, out):  # pragma: no cover 
             i = i0 + t
             p = phi[i]
             if vec[t]:
-                cr, ci = math.cos(p), -math.sin(p)
+                if with_cs:
+                    cr, ci = cs[i, 0], -cs[i, 1]
+                else:
+                    cr, ci = math.cos(p), -math.sin(p)
                 qr = par[t] + (pbr[t] * cr - pbi[t] * ci)
                 qi = pai[t] + (pbr[t] * ci + pbi[t] * cr)
                 p = p + 2.0 * math.atan2(qi, qr)
             else:
                 p = _heading_one(p, vx[t], vy[t], ux[t], uy[t], duration, d, S)
-            out[i] = _wrap_one(p) if wrap else p
+            p = wrap_angle(p) if wrap else p
+            out[i] = p
+            if with_cs:
+                cs_out[i, 0], cs_out[i, 1] = math.cos(p), math.sin(p)

@@ -91,7 +91,8 @@ def readonly(a, dtype=float) -> np.ndarray:
     return a
 
 
-def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) -> BatchContacts:
+def batch_contacts(w, rows, axle, phi, direction, arm, ee_pos, base_pos, obj_pose, intact
+                   ) -> BatchContacts:
     """Contacts of the envs ``rows`` of the ideal world ``w`` at the given state.
 
     Parameters
@@ -104,6 +105,8 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
         m.
     phi : ndarray (R, n)
         Headings, rad.
+    direction : ndarray (R, n, 2)
+        Their cos and sin (:func:`~.heading.heading_direction`).
     arm : ndarray (R, n, k)
         Arm angles, rad.
     obj_pose : ndarray (R, 3)
@@ -120,8 +123,8 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
     object_obstacle = np.zeros(R, dtype=bool)
     substeps = np.zeros(R, dtype=np.int64)
     f = readonly
-    _kernel(f(index, np.int64), f(axle), f(phi), f(arm), f(ee_pos), f(base_pos), f(obj_pose),
-            f(intact, np.bool_), f(w._fp_center), f(w._fp_half), float(w._fp_radius),
+    _kernel(f(index, np.int64), f(axle), f(phi), f(direction), f(arm), f(ee_pos), f(base_pos),
+            f(obj_pose), f(intact, np.bool_), f(w._fp_center), f(w._fp_half), float(w._fp_radius),
             f(w._link_lengths), f(w._arm_radii), float(w._max_reach), f(w._obj_box_center),
             f(w._obj_box_half), f(w._obj_radius), f(w._arm_mask, np.bool_),
             f(w._object_mask, np.bool_), f(ob.centre), f(ob.half), f(ob.yaw), f(ob.radius),
@@ -131,9 +134,9 @@ def batch_contacts(w, rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact) 
 
 
 @numba.njit(nogil=True)
-def _kernel(rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact, fc, fh, r_fp, lengths,
-            radii, max_reach, box_c, box_h, obj_r, arm_mask, obj_mask, oc, oh, oy, o_r, valid,
-            base_obstacle, base_base, arm_obstacle, object_obstacle, substeps
+def _kernel(rows, axle, phi, hdir, arm, ee_pos, base_pos, obj_pose, intact, fc, fh, r_fp,
+            lengths, radii, max_reach, box_c, box_h, obj_r, arm_mask, obj_mask, oc, oh, oy, o_r,
+            valid, base_obstacle, base_base, arm_obstacle, object_obstacle, substeps
             ):  # pragma: no cover - compiled
     R, n = phi.shape
     k, K = arm.shape[2], oc.shape[1]
@@ -148,7 +151,7 @@ def _kernel(rows, axle, phi, arm, ee_pos, base_pos, obj_pose, intact, fc, fh, r_
     for r in range(R):
         b = rows[r]
         for i in range(n):
-            c, s = math.cos(phi[r, i]), math.sin(phi[r, i])
+            c, s = hdir[r, i, 0], hdir[r, i, 1]
             cs[i], sn[i] = c, s
             cx[i] = axle[r, i, 0] + c * fc[0] - s * fc[1]
             cy[i] = axle[r, i, 1] + s * fc[0] + c * fc[1]

@@ -83,7 +83,12 @@ from .batch_state import BatchState
 from .config import TeamInit, WorldConfig
 from .dynamics import NominalModel
 from .geometry2d import base_footprint
-from .heading import heading_step, wrap_angles
+from .heading import (
+    heading_direction,
+    heading_step,
+    heading_step_with_direction,
+    wrap_angles,
+)
 from .ideal_contacts import PaddedObstacles
 from .reach import reach_flags
 from .readout_kernel import Lazy, derive
@@ -171,6 +176,7 @@ class BatchIdealWorld:
         self.model = NominalModel(rp)
         self._T = cfg.control_period
         self._d, self._S = rp.lookahead, cfg.substeps
+        self._samples = np.arange(1, self._S + 1) * (self._T / self._S)  # the reach samples, s
         lo, hi = rp.reach_interval()
         self._reach_sq = (lo * lo, hi * hi)
         self._max_reach = rp.max_reach
@@ -183,6 +189,7 @@ class BatchIdealWorld:
         z2, zb = np.zeros((B, n, 2)), np.zeros((B, n), dtype=bool)
         self._ee_pos = self._ee_vel = self._base_pos = self._base_vel = z2
         self._heading = np.zeros((B, n))
+        self._heading_dir = heading_direction(self._heading)  # cos, sin (B, n, 2)
         self._reach_flag = self.out_of_reach = zb
         self.grasp_points = z2
         self._weight_share = np.zeros(B)
@@ -258,6 +265,7 @@ class BatchIdealWorld:
             valid[:, None, :]
         )
         self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
+        self._heading_dir = heading_direction(self._heading)
         rows = slice(None) if len(index) == self.num_envs or self._out is None else index
         self._store(rows, self._derive(rows))
         return self.state()
@@ -273,7 +281,7 @@ class BatchIdealWorld:
         T, S = self._T, self._S
         x_m, v_m, x_b, v_b = self._ee_pos, self._ee_vel, self._base_pos, self._base_vel
         # reach check at the sub-step samples (both outputs are quadratic in time)
-        s = np.arange(1, S + 1) * (T / S)
+        s = self._samples
         dist_model = self.config.disturbance
         t0 = self.time
         live = dist_pos = None
@@ -286,8 +294,10 @@ class BatchIdealWorld:
             x_m, x_b, v_m, v_b, u_t, u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
         B, n = self.num_envs, self.n_robots
-        self._heading = heading_step(self._heading.reshape(-1), v_b.reshape(-1, 2),
-                                     u_n.reshape(-1, 2), T, self._d, S, wrap=True).reshape(B, n)
+        phi, cs = heading_step_with_direction(self._heading.reshape(-1),
+                                              self._heading_dir.reshape(-1, 2),
+                                              v_b.reshape(-1, 2), u_n.reshape(-1, 2), T, self._d, S)
+        self._heading, self._heading_dir = phi.reshape(B, n), cs.reshape(B, n, 2)
         # exact double integrators (new arrays: read-outs handed out earlier never change)
         dx = dv = _NO_DISTURBANCE
         if dist_pos is not None:
@@ -343,7 +353,8 @@ class BatchIdealWorld:
         zeros = np.zeros((B, n))
         return BatchState(
             time=self.time, ee_pos=self._ee_pos, ee_vel=self._ee_vel, base_pos=self._base_pos,
-            base_vel=self._base_vel, heading=self._heading, yaw_rate=o["yaw_rate"],
+            base_vel=self._base_vel, heading=self._heading, heading_dir=self._heading_dir,
+            yaw_rate=o["yaw_rate"],
             axle_pos=o["axle_pos"], lateral_slip=zeros, arm_angles=o["arm_angles"],
             joint_vel=o["joint_vel"], object_pose=o["object_pose"], object_vel=o["object_vel"],
             grasp_force=o["grasp_force"], internal_force=o["internal_force"],

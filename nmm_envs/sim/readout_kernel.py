@@ -65,7 +65,7 @@ def _two_link(w, rows) -> dict:
     index = (np.arange(w.num_envs)[rows] if isinstance(rows, slice)
              else np.asarray(rows, dtype=np.int64))
     out = two_link_readout(
-        index, w._heading, w._ee_pos, w._ee_vel, w._base_pos, w._base_vel, w._reach_flag,
+        index, w._heading_dir, w._ee_pos, w._ee_vel, w._base_pos, w._base_vel, w._reach_flag,
         w.out_of_reach, w._intact, w.grasp_points, w._object_pose, w._weight_share,
         lookahead=w._d, l1=l1, l2=l2, threshold=rp.singularity_threshold,
         stiffness=w.config.grasp_stiffness)
@@ -84,8 +84,8 @@ def _two_link(w, rows) -> dict:
         return _joint_rates(w, flat_in, low).reshape(R, n, -1)
 
     out["joint_vel"] = Lazy(joint_vel)
-    out["contacts"] = batch_contacts(w, rows, axle, phi, arm, x_m, x_b, out["object_pose"],
-                                     w._intact[rows])
+    out["contacts"] = batch_contacts(w, rows, axle, phi, w._heading_dir[rows], arm, x_m, x_b,
+                                     out["object_pose"], w._intact[rows])
     return out
 
 
@@ -120,7 +120,8 @@ def _general(w, rows) -> dict:
     internal = np.where(keep, planar - planar.mean(axis=1, keepdims=True), 0.0)
     obj_vel = np.where(intact[:, None], rigid_velocity_2d(pose, gp, v_m), 0.0)
     arm = arm.reshape(R, n, -1)
-    contacts = batch_contacts(w, rows, axle, phi, arm, x_m, x_b, pose, intact)
+    contacts = batch_contacts(w, rows, axle, phi, w._heading_dir[rows], arm, x_m, x_b, pose,
+                              intact)
     return dict(axle_pos=axle, yaw_rate=yaw_rate, arm_angles=arm,
                 joint_vel=joint_vel.reshape(R, n, -1), singular=singular, object_pose=pose,
                 object_vel=obj_vel, grasp_force=force, internal_force=internal,
@@ -149,7 +150,7 @@ def _joint_rates(w, flat_in, low: np.ndarray) -> np.ndarray:
     return thd
 
 
-def two_link_readout(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_flag,
+def two_link_readout(rows, heading_dir, ee_pos, ee_vel, base_pos, base_vel, reach_flag,
                      out_of_reach, intact, grasp_points, frozen_pose, weight_share, *,
                      lookahead: float, l1: float, l2: float, threshold: float,
                      stiffness: float) -> dict:
@@ -159,8 +160,8 @@ def two_link_readout(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_fl
     ----------
     rows : ndarray (R,) of int
         Which envs.
-    heading : ndarray (B, n)
-        Headings, rad.
+    heading_dir : ndarray (B, n, 2)
+        cos and sin of the headings (:func:`~.heading.heading_direction`).
     ee_pos, ee_vel, base_pos, base_vel : ndarray (B, n, 2)
         X_m (m), its velocity (m/s), X_b (the shoulder, m), its velocity (m/s).
     reach_flag, out_of_reach : ndarray (B, n) of bool
@@ -188,14 +189,14 @@ def two_link_readout(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_fl
         ``object_vel`` (R, 3), ``grasp_force`` (R, n, 3), ``internal_force`` (R, n, 2),
         ``peak_grasp_force`` (R, n): units as in :class:`~nmm_envs.sim.state.TeamState`.
     """
-    R, n = len(rows), heading.shape[1]
+    R, n = len(rows), heading_dir.shape[1]
     out = dict(axle_pos=np.empty((R, n, 2)), yaw_rate=np.empty((R, n)),
                arm_angles=np.empty((R, n, 2)), manipulability=np.empty((R, n)),
                singular=np.empty((R, n), dtype=np.bool_), object_pose=np.empty((R, 3)),
                object_vel=np.empty((R, 3)), grasp_force=np.empty((R, n, 3)),
                internal_force=np.empty((R, n, 2)), peak_grasp_force=np.empty((R, n)))
     f = readonly
-    _kernel(f(rows, np.int64), f(heading), f(ee_pos), f(ee_vel), f(base_pos), f(base_vel),
+    _kernel(f(rows, np.int64), f(heading_dir), f(ee_pos), f(ee_vel), f(base_pos), f(base_vel),
             f(reach_flag, np.bool_), f(out_of_reach, np.bool_), f(intact, np.bool_),
             f(grasp_points), f(frozen_pose), f(weight_share), float(lookahead), float(l1),
             float(l2), float(threshold), float(stiffness), out["axle_pos"], out["yaw_rate"],
@@ -206,16 +207,15 @@ def two_link_readout(rows, heading, ee_pos, ee_vel, base_pos, base_vel, reach_fl
 
 
 @numba.njit(nogil=True)
-def _kernel(rows, heading, x_m, v_m, x_b, v_b, reach_flag, out_of_reach, intact, gp, frozen,
+def _kernel(rows, hdir, x_m, v_m, x_b, v_b, reach_flag, out_of_reach, intact, gp, frozen,
             weight, d, l1, l2, threshold, k, axle, yaw_rate, arm, manip, singular, pose,
             obj_vel, force, internal, peak):  # pragma: no cover - compiled
-    n = heading.shape[1]
+    n = hdir.shape[1]
     grasp = np.empty((1, n, 2))  # the grasp points in the world
     for r in range(rows.shape[0]):
         b = rows[r]
         for i in range(n):
-            p = heading[b, i]
-            c, s = math.cos(p), math.sin(p)
+            c, s = hdir[b, i, 0], hdir[b, i, 1]
             axle[r, i, 0] = x_b[b, i, 0] - d * c
             axle[r, i, 1] = x_b[b, i, 1] - d * s
             yaw_rate[r, i] = (-s * v_b[b, i, 0] + c * v_b[b, i, 1]) / d
