@@ -481,3 +481,22 @@ def test_stepped_batch_two_link_readout_equals_the_numpy_readout():
             st = w.reset_envs(idx, [replace(cfg0)] * 2, [init] * 2)
             assert st.grasp_intact[idx].all()
     assert not w._intact.all()  # some grasps broke on the way
+
+
+def test_padded_obstacles_set_many_equals_one_env_at_a_time():
+    from nmm_envs.sim.ideal_contacts import PaddedObstacles
+
+    rng = np.random.default_rng(5)
+    fields = [tuple(BoxObstacle(tuple(rng.uniform(-2, 2, 2)), tuple(rng.uniform(0.1, 0.5, 2)),
+                                float(rng.uniform(-3, 3)), 0.5) for _ in range(k))
+              for k in (2, 0, 4, 1)]
+    one, many = PaddedObstacles(6), PaddedObstacles(6)
+    for b, f in zip((0, 2, 3, 5), fields, strict=True):
+        one.set(b, f)
+    before = many.centre
+    many.set_many((0, 2, 3, 5), fields)
+    for name in ("centre", "half", "yaw", "height", "radius", "valid"):
+        np.testing.assert_array_equal(getattr(many, name), getattr(one, name), err_msg=name)
+    assert many.K == 4 and many.valid.sum() == 7 and before.shape == (6, 0, 2)
+    with pytest.raises(ValueError, match="one tuple of obstacles per env index"):
+        many.set_many((0, 1), fields[:1])

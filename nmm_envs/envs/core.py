@@ -118,6 +118,7 @@ class TransportCore:
         self._u_max = np.full(B, first.u_max)
         self.state = None
         self.obs = None
+        self._fixed_init = self._fixed_config = None  # the fixed scenario's, built once
 
     def _cycles_of(self, sc: Scenario) -> int:
         return int(self.config.max_cycles or sc.max_cycles)
@@ -152,7 +153,7 @@ class TransportCore:
             sc = sample_scenario(rng, self.config.procedural_config)
         else:
             sc = self.config.scenario
-        init = sc.team_init()
+        init = self._team_init(sc)
         noise = self.config.init_noise
         if noise > 0:
             n = sc.n_robots
@@ -163,12 +164,23 @@ class TransportCore:
             )
         return sc, init
 
+    def _team_init(self, sc: Scenario) -> TeamInit:
+        """The scenario's start state (built once for the batch's fixed scenario)."""
+        if sc is not self.config.scenario:
+            return sc.team_init()
+        if self._fixed_init is None:
+            self._fixed_init = sc.team_init()
+        return self._fixed_init
+
     def reset_envs(self, index) -> None:
         """Start the envs ``index`` again (drawing from their generators); observations follow."""
         index = np.asarray(index, dtype=np.int64).ravel()
         drawn = [self._draw(int(b)) for b in index]
         scs = [sc for sc, _ in drawn]
-        configs = [sc.world_config() for sc in scs]
+        if self._fixed_config is None and self.config.scenario is not None:
+            self._fixed_config = self.config.scenario.world_config()
+        configs = [self._fixed_config if sc is self.config.scenario else sc.world_config()
+                   for sc in scs]
         inits = [init for _, init in drawn]
         procedural = self.config.procedural_config is not None
         for b, sc in zip(index, scs, strict=True):

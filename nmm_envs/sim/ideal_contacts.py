@@ -63,19 +63,28 @@ class PaddedObstacles:
 
     def set(self, b: int, obstacles: tuple[BoxObstacle, ...]) -> None:
         """Put env ``b``'s obstacles in its row (the arrays are replaced, never mutated)."""
-        self._grow(len(obstacles))
+        self.set_many([b], [obstacles])
+
+    def set_many(self, index, obstacles) -> None:
+        """Put the obstacles ``obstacles[m]`` (a tuple of :class:`BoxObstacle`) in the row of
+        env ``index[m]``, for every m (the arrays are replaced once, never mutated)."""
+        index, obstacles = [int(b) for b in index], list(obstacles)
+        if len(index) != len(obstacles):
+            raise ValueError("set_many needs one tuple of obstacles per env index")
+        self._grow(max((len(o) for o in obstacles), default=0))
         for name in ("centre", "half", "yaw", "height", "radius", "valid"):
             setattr(self, name, getattr(self, name).copy())
-        self.centre[b], self.half[b] = _FAR, 1.0
-        self.yaw[b] = self.height[b] = self.radius[b] = 0.0
-        self.valid[b] = False
-        for j, o in enumerate(obstacles):
-            self.centre[b, j] = o.center
-            self.half[b, j] = o.half_extents
-            self.yaw[b, j] = o.yaw
-            self.height[b, j] = o.height
-            self.radius[b, j] = math.hypot(*o.half_extents)
-            self.valid[b, j] = True
+        for b, obs in zip(index, obstacles, strict=True):
+            self.centre[b], self.half[b] = _FAR, 1.0
+            self.yaw[b] = self.height[b] = self.radius[b] = 0.0
+            self.valid[b] = False
+            for j, o in enumerate(obs):
+                self.centre[b, j] = o.center
+                self.half[b, j] = o.half_extents
+                self.yaw[b, j] = o.yaw
+                self.height[b, j] = o.height
+                self.radius[b, j] = math.hypot(*o.half_extents)
+                self.valid[b, j] = True
 
 
 def readonly(a, dtype=float) -> np.ndarray:

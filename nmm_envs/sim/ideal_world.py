@@ -226,6 +226,7 @@ class BatchIdealWorld:
                      "steps", "_arm_mask", "_object_mask"):
             setattr(self, name, copy(getattr(self, name)))
         rp = self.config.robot
+        placed = {}
         for b, cfg, init in zip(index, configs, inits, strict=True):
             if not 0 <= b < self.num_envs:
                 raise ValueError(f"env index {b} out of range 0..{self.num_envs - 1}")
@@ -239,7 +240,10 @@ class BatchIdealWorld:
                     "share (robot, team size, control period, physics rate, grasp stiffness "
                     "and limit, ideal_grasp_breaks, disturbance)"
                 )
-            pl = place_team(cfg, init, ees_on_grasp_points=False)
+            key = (id(cfg), id(init))  # envs started alike share one placement
+            if key not in placed:
+                placed[key] = place_team(cfg, init, ees_on_grasp_points=False)
+            pl = placed[key]
             self.placements[b] = pl
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
             self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
@@ -252,7 +256,6 @@ class BatchIdealWorld:
             self._obj_box_center[b] = cfg.obj.box_center
             self._obj_box_half[b] = cfg.obj.box_half_extents
             self._obj_radius[b] = float(np.hypot(*cfg.obj.box_half_extents))
-            self.obstacles.set(int(b), cfg.obstacles)
             self._intact[b] = True
             self._object_pose[b] = pl.object_pose
             self.break_force[b] = 0.0
@@ -260,6 +263,7 @@ class BatchIdealWorld:
             dist_sq = np.sum((pl.ee_pos - pl.base_pos) ** 2, axis=1)
             self._reach_flag[b] = (dist_sq < self._reach_sq[0]) | (dist_sq > self._reach_sq[1])
             self.out_of_reach[b] = dist_sq > self._max_reach**2
+        self.obstacles.set_many(index, [cfg.obstacles for cfg in configs])
         h, valid = self.obstacles.height, self.obstacles.valid
         self._arm_mask = (h[:, None, :] > rp.arm_height - self._arm_radii[None, :, None]) & (
             valid[:, None, :]

@@ -185,7 +185,6 @@ class TransportTask:
         self.adjacency[b] = adj
         self._edges[b] = np.triu(adj, 1)
         self._n_edges[b] = self._edges[b].sum()
-        self.obstacles.set(b, sc.obstacles)
 
     def reset_envs(self, index, scenarios=None) -> References:
         """Start the envs ``index`` again (with new scenarios for them, if given)."""
@@ -200,6 +199,7 @@ class TransportTask:
                 setattr(self, name, getattr(self, name).copy())
             for b, sc in zip(index, scenarios, strict=True):
                 self._load(int(b), sc)
+            self.obstacles.set_many(index, [sc.obstacles for sc in scenarios])
             self.baselines.set(index, [sc.baseline for sc in scenarios])
         full = len(index) == self.num_envs
         if full:
