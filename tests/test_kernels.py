@@ -296,3 +296,35 @@ def test_formation_schedule_counts_up_on_detections_and_down_otherwise():
     np.testing.assert_array_equal(scales, expect[:, :-1])
     np.testing.assert_allclose(rates, np.diff(expect, axis=1) / T, rtol=1e-15)
     assert (scales[:5, -1] == a[:5] * (1 - b[:5] * np.clip(count[:5] - H, 0, None) / L[:5])).all()
+
+
+@pytest.mark.filterwarnings("ignore:initial state adjusted")
+def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
+    """The compiled path defers the preview's sigma, acc, dpos_dsigma and phi; read, they equal
+    the numpy path's (baseline evaluated, then the node formulas), before and after pickling."""
+    import pickle
+
+    import nmm_envs
+    from nmm_envs.task.outcome import Deferred
+
+    env = nmm_envs.make_env("example_a", num_envs=4)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, (4, 3, 4)))
+    task = env.core.task
+    lazy, _ = task._references(slice(None))
+    clone = pickle.loads(pickle.dumps(lazy))
+    monkeypatch.setattr(task.baselines, "compiled", lambda rows=slice(None): None)
+    eager, _ = task._references(slice(None))
+    for name in ("ee_preview", "base_preview"):
+        a, b, c = getattr(lazy, name), getattr(eager, name), getattr(clone, name)
+        assert type(object.__getattribute__(a, "acc")) is Deferred  # nothing computed yet
+        for f in ("sigma", "pos", "vel", "acc", "dpos_dsigma", "phi"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{name}.{f}")
+            np.testing.assert_array_equal(getattr(c, f), getattr(a, f))
+        assert type(object.__getattribute__(a, "acc")) is np.ndarray  # kept once computed
+    one = lazy.env(2)  # a single env's view reads every field
+    np.testing.assert_array_equal(one.ee_preview.acc, lazy.ee_preview.acc[2])
+    env.close()

@@ -16,6 +16,7 @@ from .virtual_structure import ReferenceState
 __all__ = [
     "FAILURES",
     "PER_AGENT_METRICS",
+    "PreviewState",
     "REWARD_TERMS",
     "SHARED_METRICS",
     "SUMMARY_KEYS",
@@ -88,6 +89,39 @@ class RewardWeights:
                 raise TypeError(f"RewardWeights.{name} must be a number, got {value!r}")
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"RewardWeights.{name} must be finite and >= 0, got {value!r}")
+
+
+class Deferred:
+    """The deferred fields of a :class:`PreviewState`: ``compute()`` returns the full served
+    pass ``(sig, phi, nodes)`` (:func:`~.reference_kernel.served_references`, computed once
+    and kept by ``compute``) and ``k`` says which structure (0: EE, 1: base) is this one's."""
+
+    __slots__ = ("compute", "k")
+
+    def __init__(self, compute, k: int):
+        self.compute, self.k = compute, k
+
+    def fields(self) -> dict:
+        sig, phi, nodes = self.compute()
+        k, ahead = self.k, slice(1, None)
+        return dict(sigma=sig[:, k, ahead], acc=nodes[2][:, k, ahead],
+                    dpos_dsigma=nodes[3][:, k, ahead], phi=phi[:, k, ahead])
+
+
+@dataclass(frozen=True, eq=False)
+class PreviewState(ReferenceState):
+    """The preview's :class:`ReferenceState`, whose ``sigma``, ``acc``, ``dpos_dsigma`` and
+    ``phi`` may be :class:`Deferred`: they are computed (all four at once) when one of them is
+    first read, so that steps whose readers take only the preview's positions and velocities
+    (the observation) do not pay for them. Reading gives the same arrays either way."""
+
+    def __getattribute__(self, name):
+        value = object.__getattribute__(self, name)
+        if type(value) is Deferred:
+            for key, arr in value.fields().items():
+                object.__setattr__(self, key, arr)
+            value = object.__getattribute__(self, name)
+        return value
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,7 +23,7 @@ __all__ = ["formation_schedule", "served_references"]
 
 
 def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, base_off,
-                      scales, scale_rates):
+                      scales, scale_rates, full: bool = True):
     """Sigmas, tangent angles and nodes of both structures now and H steps ahead.
 
     Parameters
@@ -38,6 +38,10 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
         Node offsets, m.
     scales, scale_rates : ndarray (R, H + 1)
         The base formation's uniform scale and its rate (1/s) at each served step.
+    full : bool, optional
+        False: the preview steps (1 .. H) get their positions and velocities only; their
+        sigmas, tangent angles, accelerations and dGamma/dsigma are left unset (garbage), for
+        a caller that computes them later with ``full=True`` if they are read.
 
     Returns
     -------
@@ -58,7 +62,8 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
     bad = _SERVED[kind](f(which, np.int64), *kernel_args(kind, params), f(sigma, np.float64),
                   f(step, np.float64), f(end, np.float64), f(rate, np.float64),
                   f(v_s, np.float64), f(ee_off, np.float64), f(base_off, np.float64),
-                  f(scales, np.float64), f(scale_rates, np.float64), sig, phi, nodes)
+                  f(scales, np.float64), f(scale_rates, np.float64), bool(full), sig, phi,
+                  nodes)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     return sig, phi, nodes
@@ -115,7 +120,7 @@ def _served_for(kind: int):
 
     @numba.njit(nogil=True, error_model="numpy")
     def served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, rate, v_s, ee_off,
-               base_off, scales, srates, sig, phi, out):  # pragma: no cover - compiled
+               base_off, scales, srates, full, sig, phi, out):  # pragma: no cover - compiled
         R, _, M, n = sig.shape
         bad = 0
         a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
@@ -145,11 +150,12 @@ def _served_for(kind: int):
                         px, py, vx, vy, ax, ay, gx, gy = node_point(
                             c, s, ra, rb, v, 0.0, y * lx, y * ly, yd * lx, yd * ly, 0.0, 0.0,
                             a0, a1, b0, b1, c0, c1)
-                        sig[r, st, j, i], phi[r, st, j, i] = x, ang
                         out[0, r, st, j, i, 0], out[0, r, st, j, i, 1] = px, py
                         out[1, r, st, j, i, 0], out[1, r, st, j, i, 1] = vx, vy
-                        out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay
-                        out[3, r, st, j, i, 0], out[3, r, st, j, i, 1] = gx, gy
+                        if full or j == 0:
+                            sig[r, st, j, i], phi[r, st, j, i] = x, ang
+                            out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay
+                            out[3, r, st, j, i, 0], out[3, r, st, j, i, 1] = gx, gy
         return bad
 
     return served

@@ -55,6 +55,8 @@ from .outcome import (
     REWARD_TERMS,
     SHARED_METRICS,
     SUMMARY_KEYS,
+    Deferred,
+    PreviewState,
     References,
     RewardWeights,
     StepOutcome,
@@ -90,6 +92,20 @@ def _steps(m: int, step: np.ndarray) -> np.ndarray:
 
 def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
     return ReferenceState(*(getattr(ref, f)[index] for f in _REFERENCE_FIELDS))
+
+
+class _FullPass:
+    """One step's served pass with every field of the preview (run when a deferred preview
+    field is first read; the inputs are the task's arrays of that step, which the task
+    replaces, never mutates)."""
+
+    def __init__(self, args: tuple):
+        self.args, self.result = args, None
+
+    def __call__(self):
+        if self.result is None:
+            self.result, self.args = served_references(*self.args), None
+        return self.result
 
 
 class TransportTask:
@@ -263,14 +279,24 @@ class TransportTask:
         ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
         compiled = self.baselines.compiled(rows)
         if compiled is not None:
-            sig, phi, nodes = served_references(*compiled, sigma, step, end, rate, v_s, ee_off,
-                                                base_off, scales, rates)
-        else:
-            sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
-                             end[:, None, None, None])  # (R, 2, H + 1, n)
-            b = self.baselines.evaluate(sig, rows)
-            phi = b.phi
-            nodes = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
+            # the preview's positions and velocities now, its other fields when first read
+            args = (*compiled, sigma, step, end, rate, v_s, ee_off, base_off, scales, rates)
+            sig, phi, nodes = served_references(*args, full=False)
+            full = _FullPass(args)
+            ee, base = (ReferenceState(sig[:, k, 0], *nodes[:, :, k, 0], phi[:, k, 0])
+                        for k in (0, 1))
+            ee_ahead, base_ahead = (
+                PreviewState(Deferred(full, k), nodes[0, :, k, 1:], nodes[1, :, k, 1:],
+                             Deferred(full, k), Deferred(full, k), Deferred(full, k))
+                for k in (0, 1))
+            refs = References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
+                              sigma[:, 1].copy())
+            return refs, near[:, 0]
+        sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
+                         end[:, None, None, None])  # (R, 2, H + 1, n)
+        b = self.baselines.evaluate(sig, rows)
+        phi = b.phi
+        nodes = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
         ee, base = (ReferenceState(sig[:, k], *nodes[:, :, k], phi[:, k]) for k in (0, 1))
         cur, ahead = (slice(None), 0), (slice(None), slice(1, None))
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
