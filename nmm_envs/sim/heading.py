@@ -146,6 +146,13 @@ def _wrap_kernel(a, out):  # pragma: no cover - compiled
         out[i] = wrap_angle(a[i])
 
 
+@numba.njit(nogil=True, inline="always")
+def _norm(x, y):  # pragma: no cover - compiled
+    """|(x, y)| for the routing bounds (a plain square root: math.hypot's care for overflow
+    costs ~20 ns a call, and a bound needs none)."""
+    return math.sqrt(x * x + y * y)
+
+
 @numba.njit(nogil=True)
 def _heading_one(p, vx, vy, ux, uy, duration, d, S):  # pragma: no cover - compiled
     """The heading after the period of one robot: the reference scalar routine.
@@ -160,7 +167,7 @@ def _heading_one(p, vx, vy, ux, uy, duration, d, S):  # pragma: no cover - compi
     # an upper bound of int |V| / d over the period decides whether the composed
     # propagator can be applied at once (the heading change it gives is known modulo
     # 4 pi) or the sub-steps must be applied one by one (very fast bases)
-    slow = (duration / d) * (math.hypot(vx, vy) + math.hypot(ux, uy) * duration) < 6.0
+    slow = (duration / d) * (_norm(vx, vy) + _norm(ux, uy) * duration) < 6.0
     pa = 1.0 + 0.0j  # composed propagator [[pa, pb], [conj pb, conj pa]]
     pb = 0.0j
     for j in range(S):
@@ -218,7 +225,7 @@ def _heading_kernel(phi, cs, v0, u, duration, d, S, wrap, out, cs_out, with_cs
             par[t], pai[t], pbr[t], pbi[t] = 1.0, 0.0, 0.0, 0.0
             # |s2| <= max(|beta|^2, kappa^2) with |beta| <= k (|v| + duration |u|) on every
             # sub-step; the scalar routine's "slow" test, as it computes it
-            vn, un = math.hypot(x, y), math.hypot(ax, ay)
+            vn, un = _norm(x, y), _norm(ax, ay)
             bound = k * (vn + un * duration)
             slow = (duration / d) * (vn + un * duration) < 6.0
             vec[t] = slow and bound * bound < _BOUND and kappa * kappa < _BOUND

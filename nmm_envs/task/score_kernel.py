@@ -140,7 +140,8 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
             mx += xm[b, i, 0]
             my += xm[b, i, 1]
             done = done and sm[b, i] >= sigma_end[b]
-        to_end = math.hypot(pose[b, 0] - end[b, 0], pose[b, 1] - end[b, 1])
+        ex, ey = pose[b, 0] - end[b, 0], pose[b, 1] - end[b, 1]
+        to_end = math.sqrt(ex * ex + ey * ey)  # (math.hypot costs ~20 ns a call)
         delivered = intact[b] and to_end <= tol[b] and done
         hits = 0
         for i in range(n):
@@ -157,7 +158,8 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
             e2 += sq[2, b, i]
             e3 += sq[3, b, i]
             clip_sum += clipped[b, i] / actions.shape[2]
-            f = math.hypot(internal[b, i, 0], internal[b, i, 1])
+            fx, fy = internal[b, i, 0], internal[b, i, 1]
+            f = math.sqrt(fx * fx + fy * fy)
             force[b, i] = f
             eff = 0.0
             for k in range(4):
@@ -176,7 +178,8 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
             top_f = max(top_f, f)
             top_g = max(top_g, peak_grasp[b, i])
         env[4, b] = to_end  # ENV_TERMS order
-        env[5, b] = math.hypot(hx / n - mx / n, hy / n - my / n)
+        gx, gy = hx / n - mx / n, hy / n - my / n
+        env[5, b] = math.sqrt(gx * gx + gy * gy)
         env[6, b], env[7, b] = delivered, failure
         env[8, b], env[9, b], env[10, b], env[11, b] = top_f, top_g, top_u, hits
         env[12, b], env[13, b], env[14, b], env[15, b] = e0 / n, e1 / n, e2 / n, e3 / n
