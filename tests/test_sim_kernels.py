@@ -163,7 +163,8 @@ def test_vectorised_heading_equals_the_scalar_recursion(scale):
     for duration, d, S in ((0.1, 0.25, 24), (0.05, 0.4, 7), (0.2, 0.15, 1)):
         got = heading_step(phi, v, u, duration, d, S)
         ref = np.array([heading_reference(phi[i], v[i], u[i], duration, d, S) for i in range(N)])
-        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
+        # rounding only (fused multiply-adds; fast bases turn by radians in one sub-step)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(heading_step(phi, v, u, duration, d, S, wrap=True),
                                       wrap_angles(got))
         if scale <= 0.02:

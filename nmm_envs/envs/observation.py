@@ -263,11 +263,6 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
                 out[e, i, o_brv + d] = b_vel[e, i, d]
                 out[e, i, o_era + d] = e_acc[e, i, d]
                 out[e, i, o_bra + d] = b_acc[e, i, d]
-                for j in range(H):
-                    out[e, i, o_erp + 2 * (j + 1) + d] = ep_pos[e, j, i, d] - ee_pos[e, i, d]
-                    out[e, i, o_erv + 2 * (j + 1) + d] = ep_vel[e, j, i, d]
-                    out[e, i, o_brp + 2 * (j + 1) + d] = bp_pos[e, j, i, d] - base_pos[e, i, d]
-                    out[e, i, o_brv + 2 * (j + 1) + d] = bp_vel[e, j, i, d]
                 out[e, i, o_obj + d] = obj_pose[e, d] - ee_pos[e, i, d]
                 out[e, i, o_gr + d] = internal[e, i, d]
             if has_dir:
@@ -275,6 +270,24 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
             else:
                 out[e, i, o_h] = math.cos(heading[e, i])
                 out[e, i, o_h + 1] = math.sin(heading[e, i])
+            # the preview rows, each field written in order
+            ex, ey, bx, by = ee_pos[e, i, 0], ee_pos[e, i, 1], base_pos[e, i, 0], base_pos[e, i, 1]
+            for j in range(H):
+                q = 2 * (j + 1)
+                out[e, i, o_erp + q] = ep_pos[e, j, i, 0] - ex
+                out[e, i, o_erp + q + 1] = ep_pos[e, j, i, 1] - ey
+            for j in range(H):
+                q = 2 * (j + 1)
+                out[e, i, o_erv + q] = ep_vel[e, j, i, 0]
+                out[e, i, o_erv + q + 1] = ep_vel[e, j, i, 1]
+            for j in range(H):
+                q = 2 * (j + 1)
+                out[e, i, o_brp + q] = bp_pos[e, j, i, 0] - bx
+                out[e, i, o_brp + q + 1] = bp_pos[e, j, i, 1] - by
+            for j in range(H):
+                q = 2 * (j + 1)
+                out[e, i, o_brv + q] = bp_vel[e, j, i, 0]
+                out[e, i, o_brv + q + 1] = bp_vel[e, j, i, 1]
             for j in range(k):
                 out[e, i, o_arm + j] = wrap_angle(arm[e, i, j])
             out[e, i, o_sig] = sig_ee[e, i]

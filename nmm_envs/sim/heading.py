@@ -12,7 +12,9 @@ arithmetic without branches, so that the compiler vectorises it. That loop uses 
 series of the sub-step exponential; a robot for which a cheap bound does not guarantee that
 series on every sub-step (a fast base: ``|V| h / (2 d)`` beyond ~0.05), or whose composed
 propagator may not be applied at once, is stepped by the scalar routine :func:`_heading_one`
-instead (the same arithmetic, with the closed forms). Both give the same results.
+instead (the same arithmetic, with the closed forms). Both give the same results to rounding
+(the kernel uses fused multiply-adds; the tests hold both within 1e-12 rad of a plain complex
+arithmetic recursion).
 """
 
 from __future__ import annotations
@@ -200,7 +202,7 @@ def _heading_one(p, vx, vy, ux, uy, duration, d, S):  # pragma: no cover - compi
     return p
 
 
-@numba.njit(nogil=True)
+@numba.njit(nogil=True, fastmath={"contract"})  # fused multiply-adds (results within 1e-15)
 def _heading_kernel(phi, cs, v0, u, duration, d, S, wrap, out, cs_out, with_cs
                     ):  # pragma: no cover - compiled
     # with_cs: cs (N, 2) holds cos / sin of phi; those of the results go to cs_out
