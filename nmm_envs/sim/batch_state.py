@@ -17,11 +17,17 @@ from .state import Contacts, TeamState
 __all__ = ["BatchContacts", "BatchState"]
 
 
+_FIELD_NAMES: dict = {}  # dataclass type -> its field names (dataclasses.fields is slow)
+
+
 def _freeze(obj) -> None:
-    for f in fields(obj):
-        v = object.__getattribute__(obj, f.name)
-        if isinstance(v, np.ndarray):
-            v.setflags(write=False)
+    names = _FIELD_NAMES.get(type(obj))
+    if names is None:
+        names = _FIELD_NAMES[type(obj)] = tuple(f.name for f in fields(obj))
+    for name in names:
+        v = object.__getattribute__(obj, name)
+        if isinstance(v, np.ndarray) and v.flags.writeable:
+            v.flags.writeable = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -108,12 +108,16 @@ def sine_terms(sigma, p):
 
 
 @numba.njit(nogil=True, inline="always", error_model="numpy")
-def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta):  # pragma: no cover - compiled
+def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta, angle=True
+                ):  # pragma: no cover - compiled
     """The baseline state at sigma ``x`` of parameter set ``e``: X_r0 (2), X' (2), X'' (2),
-    phi, phi', phi'' and ``|X'|^2`` (10 scalars)."""
+    phi, phi', phi'' and ``|X'|^2`` (10 scalars); phi is 0 unless ``angle``."""
     if kind == SINE:
         a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine, e)
-        ang = math.atan2(b1, b0)
+        ang = math.atan2(b1, b0) if angle else 0.0
+    elif not angle:
+        a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
+        ang = 0.0
     else:
         a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
         seg = 0

@@ -137,7 +137,8 @@ def _served_for(kind: int):
                         if x != last:  # a repeated sigma keeps the previous point's state
                             last = x
                             a0, a1, b0, b1, c0, c1, ang, ra, rb, sq = state_point(
-                                kind, x, e, sine, s0, p0, v0, cs, w, dv, theta)
+                                kind, x, e, sine, s0, p0, v0, cs, w, dv, theta,
+                                full or j == 0)  # the angle only where it is written
                             bad += sq <= 1e-24
                             # cos / sin of the tangent angle: the unit tangent (no trigonometry)
                             inv = 1.0 / math.sqrt(sq)
