@@ -169,6 +169,8 @@ def test_step_terms_equal_the_reward_formulas(terminate):
                    pose, intact, peak, ee_off, end, tol, sigma_end, terminate)
     sq = np.stack([np.sum((r - o) ** 2, -1) for r, o in zip(ref, own, strict=True)])
     np.testing.assert_allclose(t["sq"], sq, rtol=1e-14)
+    np.testing.assert_array_equal(t["err"], np.sqrt(t["sq"]))
+    np.testing.assert_array_equal(t["saturation"], clipped / 4)
     sync = np.array([[sum(adj[b, i, j] * ((sm[b, i] - sm[b, j]) ** 2 + (sb[b, i] - sb[b, j]) ** 2)
                           for j in range(n)) for i in range(n)] for b in range(B)])
     force = np.linalg.norm(internal, axis=-1)
@@ -286,11 +288,13 @@ def test_formation_schedule_counts_up_on_detections_and_down_otherwise():
     near = rng.random((R, H + 1)) < 0.5
     near[:5] = False  # envs without detections step down to 0
     a, b = rng.uniform(0.5, 1.5, R), rng.uniform(0.0, 0.6, R)
-    scales, rates = formation_schedule(count, near, L, a, b, T)
+    scales, rates, following = formation_schedule(count, near, L, a, b, T)
     c = count.copy()
     expect = [a * (1 - b * np.clip(c, 0, L) / L)]
     for j in range(H + 1):
         c = np.where(near[:, j], np.minimum(c + 1, L), np.maximum(c - 1, 0)).astype(int)
+        if j == 0:
+            np.testing.assert_array_equal(following, c)
         expect.append(a * (1 - b * np.clip(c, 0, L) / L))
     expect = np.stack(expect, axis=1)  # (R, H + 2)
     np.testing.assert_array_equal(scales, expect[:, :-1])

@@ -190,6 +190,8 @@ class BatchIdealWorld:
         self._ee_pos = self._ee_vel = self._base_pos = self._base_vel = z2
         self._heading = np.zeros((B, n))
         self._heading_dir = heading_direction(self._heading)  # cos, sin (B, n, 2)
+        self._zeros = np.zeros((B, n))
+        self._zeros.flags.writeable = False
         self._reach_flag = self.out_of_reach = zb
         self.grasp_points = z2
         self._weight_share = np.zeros(B)
@@ -353,8 +355,7 @@ class BatchIdealWorld:
     def state(self) -> BatchState:
         """The current read-out of every env."""
         o = self._out
-        B, n = self.num_envs, self.n_robots
-        zeros = np.zeros((B, n))
+        zeros = self._zeros  # lateral slip and torque clipping: none in this model
         return BatchState(
             time=self.time, ee_pos=self._ee_pos, ee_vel=self._ee_vel, base_pos=self._base_pos,
             base_vel=self._base_vel, heading=self._heading, heading_dir=self._heading_dir,

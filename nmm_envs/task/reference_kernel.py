@@ -92,23 +92,28 @@ def formation_schedule(count, near, L, a, b, T: float):
     -------
     scales, rates : ndarray (R, H + 1)
         Y (1) and dY/dt (1/s) at steps k .. k + H.
+    following : ndarray (R,) of int
+        The count at step k + 1 (``c_1``).
     """
     R, M = np.shape(near)
     scales, rates = np.empty((R, M)), np.empty((R, M))
+    following = np.empty(R, dtype=np.int64)
     f = np.ascontiguousarray
     _schedule(f(count, np.int64), f(near, np.bool_), f(L, np.float64), f(a, np.float64),
-              f(b, np.float64), float(T), scales, rates)
-    return scales, rates
+              f(b, np.float64), float(T), scales, rates, following)
+    return scales, rates, following
 
 
 @numba.njit(nogil=True, error_model="numpy")
-def _schedule(count, near, L, a, b, T, scales, rates):  # pragma: no cover - compiled
+def _schedule(count, near, L, a, b, T, scales, rates, following):  # pragma: no cover - compiled
     R, M = near.shape
     for r in range(R):
         c = count[r]
         prev = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
         for j in range(M):
             c = int(min(c + 1.0, L[r])) if near[r, j] else max(c - 1, 0)
+            if j == 0:
+                following[r] = c
             y = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
             scales[r, j], rates[r, j] = prev, (y - prev) / T
             prev = y

@@ -90,22 +90,25 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     Returns
     -------
     dict of ndarrays
-        ``sq`` (4, B, n) squared errors, ``sync`` (B, n) each agent's synchronisation penalty,
-        ``force`` (B, n) internal-force norms, ``rows`` (7, B, n) reward terms, ``rewards``
-        (B, n) and ``env``: a dict of (B,) arrays named :data:`ENV_TERMS` -- the graph terms,
-        object_to_end (m), the held point's gap to the EE centroid (m), delivered (0/1), the
-        failure code, the step's largest internal force, grasp force and |action|, the number
-        of colliding robots, the team means of the four squared errors and the mean fraction
-        of clipped action components.
+        ``sq`` (4, B, n) squared errors and ``err`` their square roots, ``sync`` (B, n) each
+        agent's synchronisation penalty, ``force`` (B, n) internal-force norms, ``saturation``
+        (B, n) the fraction of clipped action components, ``rows`` (7, B, n) reward terms,
+        ``rewards`` (B, n) and ``env``: a dict of (B,) arrays named :data:`ENV_TERMS` -- the
+        graph terms, object_to_end (m), the held point's gap to the EE centroid (m), delivered
+        (0/1), the failure code, the step's largest internal force, grasp force and |action|,
+        the number of colliding robots, the team means of the four squared errors and the mean
+        fraction of clipped action components.
     """
     B, n = sigma_ee.shape
-    out = dict(sq=np.empty((4, B, n)), sync=np.empty((B, n)), force=np.empty((B, n)),
-               rows=np.empty((7, B, n)), rewards=np.empty((B, n)))
+    out = dict(sq=np.empty((4, B, n)), err=np.empty((4, B, n)), sync=np.empty((B, n)),
+               force=np.empty((B, n)), saturation=np.empty((B, n)), rows=np.empty((7, B, n)),
+               rewards=np.empty((B, n)))
     env = np.zeros((len(ENV_TERMS), B))  # the graph rows accumulate
     _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
           clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
           sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), out["sync"],
-          out["sq"], out["force"], out["rows"], out["rewards"], env)
+          out["sq"], out["err"], out["force"], out["saturation"], out["rows"], out["rewards"],
+          env)
     out["env"] = dict(zip(ENV_TERMS, env, strict=True))
     return out
 
@@ -113,7 +116,7 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
 @numba.njit(nogil=True)
 def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, internal, actions,
           clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end, term_col,
-          diff, sync_i, sq, force, rows, rewards, env):  # pragma: no cover - compiled
+          diff, sync_i, sq, err, force, sat, rows, rewards, env):  # pragma: no cover - compiled
     B, n = sm.shape
     for b in range(B):
         for i in range(n):
@@ -129,6 +132,7 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
                 if k < 2:
                     diff[b, k, i, 0], diff[b, k, i, 1] = dx, dy
                 sq[k, b, i] = dx * dx + dy * dy
+                err[k, b, i] = math.sqrt(sq[k, b, i])
         _env_graph(b, diff, sm, sb, adj, edges, sync_i, env)
         # the object's state: held point, distance to the end, delivery and failure
         c, s = math.cos(pose[b, 2]), math.sin(pose[b, 2])
@@ -157,7 +161,8 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
             e1 += sq[1, b, i]
             e2 += sq[2, b, i]
             e3 += sq[3, b, i]
-            clip_sum += clipped[b, i] / actions.shape[2]
+            sat[b, i] = clipped[b, i] / actions.shape[2]
+            clip_sum += sat[b, i]
             fx, fy = internal[b, i, 0], internal[b, i, 1]
             f = math.sqrt(fx * fx + fy * fy)
             force[b, i] = f

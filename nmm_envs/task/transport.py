@@ -243,13 +243,13 @@ class TransportTask:
                 acc[key] = acc[key].copy()
                 acc[key][index] = 0
         rows = slice(None) if full or self._refs is None else index
-        refs, near = self._references(rows)
+        refs, following = self._references(rows)
         if isinstance(rows, slice):
-            self._refs, self._near_now = refs, near
+            self._refs, self._next_count = refs, following
         else:
             self._refs = _splice(self._refs, rows, refs)
-            self._near_now = self._near_now.copy()
-            self._near_now[rows] = near
+            self._next_count = self._next_count.copy()
+            self._next_count[rows] = following
         return self._refs
 
     @property
@@ -265,7 +265,8 @@ class TransportTask:
         return self._sigma[:, 1]
 
     def _references(self, rows):
-        """References now and H steps ahead, and this step's detection flags, for ``rows``."""
+        """References now and H steps ahead, and the transform's count at the next step, for
+        ``rows``."""
         H, T = self.horizon, self.T
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
@@ -274,7 +275,7 @@ class TransportTask:
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.any():
             near = self._detect(rows, sigma, step, end, valid)
-        scales, rates = formation_schedule(self.count[rows], near, self._tr_L[rows],
+        scales, rates, following = formation_schedule(self.count[rows], near, self._tr_L[rows],
                                            self._tr_a[rows], self._tr_b[rows], T)  # (R, H + 1)
         ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
         compiled = self.baselines.compiled(rows)
@@ -291,7 +292,7 @@ class TransportTask:
                 for k in (0, 1))
             refs = References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
                               sigma[:, 1].copy())
-            return refs, near[:, 0]
+            return refs, following
         sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                          end[:, None, None, None])  # (R, 2, H + 1, n)
         b = self.baselines.evaluate(sig, rows)
@@ -302,7 +303,7 @@ class TransportTask:
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
                           sigma[:, 1].copy())
-        return refs, near[:, 0]
+        return refs, following
 
     def _detect(self, rows, sigma, step, end, valid) -> np.ndarray:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
@@ -341,11 +342,9 @@ class TransportTask:
             self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
             (refs.ee.phi, refs.base.phi))
-        c = self.count
-        self.count = np.where(self._near_now, np.minimum(c + 1, self._tr_L), np.maximum(c - 1, 0))
-        self.count = self.count.astype(np.int64)
+        self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
-        self._refs, self._near_now = self._references(slice(None))
+        self._refs, self._next_count = self._references(slice(None))
         return self._score(new, self._refs, actions, clipped)
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
@@ -358,11 +357,10 @@ class TransportTask:
             clipped, self._weight_vector, self.grasp_force_limit, s.object_pose, s.grasp_intact,
             s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
             self.terminate_on_collision)
-        sq, force, env = t["sq"], t["force"], t["env"]
-        err = np.sqrt(sq)
+        err, force, env = t["err"], t["force"], t["env"]
         denom = np.maximum(2.0 * self._n_edges, 1.0)
         delivered, failure = env["delivered"] > 0, env["failure"].astype(np.int64)
-        sat = clipped / actions.shape[2]
+        sat = t["saturation"]
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
