@@ -33,7 +33,8 @@ ENV_TERMS = (
 
 @numba.njit(nogil=True, inline="always")
 def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - compiled
-    """Env b's graph terms: ``sync_i[b]`` and ``out[0:4, b]`` (the first four ENV_TERMS)."""
+    """Env b's graph terms: ``sync_i[b]`` and ``out[0:4, b]`` (the first four ENV_TERMS), from
+    its position errors ``diff`` (2, n, 2) (EEs, bases)."""
     n = sm.shape[1]
     for i in range(n):
         acc = 0.0
@@ -47,8 +48,8 @@ def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - 
                 out[0, b] = max(out[0, b], max(abs(dm), abs(db)))
                 out[1, b] += sq
                 for k in range(2):
-                    gx = diff[b, k, j, 0] - diff[b, k, i, 0]
-                    gy = diff[b, k, j, 1] - diff[b, k, i, 1]
+                    gx = diff[k, j, 0] - diff[k, i, 0]
+                    gy = diff[k, j, 1] - diff[k, i, 1]
                     g2 = gx * gx + gy * gy
                     out[2, b] += math.sqrt(g2)
                     out[3, b] += g2
@@ -106,7 +107,7 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     env = np.zeros((len(ENV_TERMS), B))  # the graph rows accumulate
     _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
           clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
-          sigma_end, bool(terminate_on_collision), np.empty((B, 2, n, 2)), out["sync"],
+          sigma_end, bool(terminate_on_collision), out["sync"],
           out["sq"], out["err"], out["force"], out["saturation"], out["rows"], out["rewards"],
           env)
     out["env"] = dict(zip(ENV_TERMS, env, strict=True))
@@ -116,8 +117,9 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
 @numba.njit(nogil=True)
 def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, internal, actions,
           clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end, term_col,
-          diff, sync_i, sq, err, force, sat, rows, rewards, env):  # pragma: no cover - compiled
+          sync_i, sq, err, force, sat, rows, rewards, env):  # pragma: no cover - compiled
     B, n = sm.shape
+    diff = np.empty((2, n, 2))  # one env's position errors at a time
     for b in range(B):
         for i in range(n):
             for k in range(4):
@@ -130,7 +132,7 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
                 else:
                     dx, dy = rvb[b, i, 0] - vb[b, i, 0], rvb[b, i, 1] - vb[b, i, 1]
                 if k < 2:
-                    diff[b, k, i, 0], diff[b, k, i, 1] = dx, dy
+                    diff[k, i, 0], diff[k, i, 1] = dx, dy
                 sq[k, b, i] = dx * dx + dy * dy
                 err[k, b, i] = math.sqrt(sq[k, b, i])
         _env_graph(b, diff, sm, sb, adj, edges, sync_i, env)
