@@ -115,17 +115,16 @@ def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta, angle=True
     if kind == SINE:
         a0, a1, b0, b1, c0, c1, e0, e1 = sine_point(x, sine, e)
         ang = math.atan2(b1, b0) if angle else 0.0
-    elif not angle:
-        a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
-        ang = 0.0
     else:
         a0, a1, b0, b1, c0, c1, e0, e1 = ramp_point(x, e, s0, p0, v0, cs, w, dv)
-        seg = 0
-        for k in range(cs.shape[1]):
-            seg += x >= cs[e, k]
-        ref = theta[e, seg]
-        diff = math.atan2(b1, b0) - ref + _PI
-        ang = ref + ((diff % _TWO_PI) - _PI)
+        ang = 0.0
+        if angle:
+            seg = 0
+            for k in range(cs.shape[1]):
+                seg += x >= cs[e, k]
+            ref = theta[e, seg]
+            diff = math.atan2(b1, b0) - ref + _PI
+            ang = ref + ((diff % _TWO_PI) - _PI)
     ra, rb, sq = tangent_rates(b0, b1, c0, c1, e0, e1)
     return a0, a1, b0, b1, c0, c1, ang, ra, rb, sq
 
