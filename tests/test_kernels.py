@@ -332,3 +332,33 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
     one = lazy.env(2)  # a single env's view reads every field
     np.testing.assert_array_equal(one.ee_preview.acc, lazy.ee_preview.acc[2])
     env.close()
+
+
+def test_accumulate_adds_a_step_to_the_episode_sums():
+    from nmm_envs.task.score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate
+
+    rng = np.random.default_rng(8)
+    B = 7
+    env = rng.uniform(0, 2, (len(ENV_TERMS), B))
+    env[ENV_TERMS.index("colliding")] = rng.integers(0, 3, B)
+    env[ENV_TERMS.index("peak_force"), 2] = np.nan  # a blown-up step stays visible
+    denom, u_max = np.maximum(2.0 * rng.integers(0, 4, B), 1.0), rng.uniform(0.5, 2, B)
+    substeps = rng.integers(0, 5, B)
+    acc = rng.uniform(0, 1, (len(ACC_TERMS), B))
+    counts = rng.integers(0, 9, (len(ACC_COUNTS), B))
+    before_acc, before_counts = acc.copy(), counts.copy()
+    accumulate(env, denom, u_max, substeps, acc, counts)
+    e, a = dict(zip(ENV_TERMS, env, strict=True)), dict(zip(ACC_TERMS, before_acc, strict=True))
+    want = {"ee_err": a["ee_err"] + e["mean_sq_ee"], "base_err": a["base_err"] + e["mean_sq_base"],
+            "ee_vel_err": a["ee_vel_err"] + e["mean_sq_ee_vel"],
+            "base_vel_err": a["base_vel_err"] + e["mean_sq_base_vel"],
+            "sync_err": a["sync_err"] + e["sync_sq"] / denom,
+            "formation_err": a["formation_err"] + e["gap_sq"] / denom,
+            "saturation": a["saturation"] + e["saturation"],
+            "peak_force": np.maximum(a["peak_force"], e["peak_force"]),
+            "peak_grasp": np.maximum(a["peak_grasp"], e["peak_grasp"]),
+            "peak_u": np.maximum(a["peak_u"], e["peak_u"] * u_max)}
+    np.testing.assert_array_equal(acc, np.stack([want[k] for k in ACC_TERMS]))
+    assert np.isnan(acc[ACC_TERMS.index("peak_force"), 2])
+    np.testing.assert_array_equal(counts, before_counts + np.stack(
+        [np.ones(B, int), e["colliding"] > 0, substeps]))

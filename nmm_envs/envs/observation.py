@@ -172,7 +172,7 @@ class ObservationLayout:
               f64(time_left), f64(idx, dtype=np.int64), np.asarray(mask), by_graph,
               f64(s.object_pose), f64(s.object_vel), f64(s.internal_force),
               f64(s.grasp_force), f64(s.grasp_intact, dtype=np.bool_))
-        if self.K and obstacles.valid.any():
+        if self.K and obstacles.K and obstacles.valid.any():
             _obstacle_slots(out, self.slices["obstacles"].start, self.K, f64(s.base_pos),
                             f64(obstacles.centre), f64(obstacles.half), f64(obstacles.yaw),
                             f64(obstacles.valid, dtype=np.bool_))

@@ -20,7 +20,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["ENV_TERMS", "step_terms"]
+__all__ = ["ACC_COUNTS", "ACC_TERMS", "ENV_TERMS", "accumulate", "step_terms"]
 
 ENV_TERMS = (
     "sync_max", "sync_sq", "gap_sum", "gap_sq",  # graph terms over the edges
@@ -29,6 +29,12 @@ ENV_TERMS = (
     "mean_sq_ee", "mean_sq_base", "mean_sq_ee_vel", "mean_sq_base_vel", "saturation",
 )
 """Names of :func:`step_terms`' per-env outputs, in the order the kernel writes them."""
+ACC_TERMS = ("ee_err", "base_err", "ee_vel_err", "base_vel_err", "sync_err", "formation_err",
+             "saturation", "peak_force", "peak_grasp", "peak_u")
+"""Rows of an episode's float accumulators (:func:`accumulate`): the sums of the team-mean
+squared errors, of the graph terms over ``max(2 |E|, 1)``, of the saturation, and the peaks."""
+ACC_COUNTS = ("count", "collision_steps", "collision_substeps")
+"""Rows of an episode's int accumulators: steps, steps with a collision, colliding substeps."""
 
 
 @numba.njit(nogil=True, inline="always")
@@ -111,7 +117,53 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
           out["sq"], out["err"], out["force"], out["saturation"], out["rows"], out["rewards"],
           env)
     out["env"] = dict(zip(ENV_TERMS, env, strict=True))
+    out["env_rows"] = env
     return out
+
+
+def accumulate(env_rows, denom, u_max, substeps, acc, counts) -> None:
+    """Add one step's terms to every env's episode accumulators, in place.
+
+    Parameters
+    ----------
+    env_rows : ndarray (len(ENV_TERMS), B)
+        :func:`step_terms`' per-env outputs (its ``env_rows``).
+    denom : ndarray (B,)
+        ``max(2 |E|, 1)`` of each env's graph.
+    u_max : ndarray (B,)
+        Command bound, m/s^2 (the peak |u| is kept in m/s^2).
+    substeps : ndarray (B,) of int
+        The step's substeps with a contact.
+    acc : ndarray (len(ACC_TERMS), B)
+    counts : ndarray (len(ACC_COUNTS), B) of int
+    """
+    _accumulate(env_rows, denom, u_max, substeps, acc, counts)
+
+
+@numba.njit(nogil=True, inline="always")
+def _peak(a, v):  # pragma: no cover - compiled
+    """np.maximum of two floats (nan if either is)."""
+    if a != a or v != v:
+        return math.nan
+    return a if a >= v else v
+
+
+@numba.njit(nogil=True)
+def _accumulate(env, denom, u_max, substeps, acc, counts):  # pragma: no cover - compiled
+    for b in range(env.shape[1]):  # ENV_TERMS rows -> ACC_TERMS rows
+        acc[0, b] += env[12, b]
+        acc[1, b] += env[13, b]
+        acc[2, b] += env[14, b]
+        acc[3, b] += env[15, b]
+        acc[4, b] += env[1, b] / denom[b]
+        acc[5, b] += env[3, b] / denom[b]
+        acc[6, b] += env[16, b]
+        acc[7, b] = _peak(acc[7, b], env[8, b])
+        acc[8, b] = _peak(acc[8, b], env[9, b])
+        acc[9, b] = _peak(acc[9, b], env[10, b] * u_max[b])
+        counts[0, b] += 1
+        counts[1, b] += env[11, b] > 0
+        counts[2, b] += substeps[b]
 
 
 @numba.njit(nogil=True)

@@ -66,7 +66,7 @@ from .outcome import (
 from .path_kernel import advance_sigmas
 from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
-from .score_kernel import step_terms
+from .score_kernel import ACC_COUNTS, ACC_TERMS, accumulate, step_terms
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -224,10 +224,8 @@ class TransportTask:
             self._rate = np.zeros((B, 2, self.n))
             self.count = np.zeros(B, dtype=np.int64)
             self.steps = np.zeros(B, dtype=np.int64)
-            self._acc = {k: np.zeros(B) for k in _SUMS + ("saturation", "peak_force",
-                                                          "peak_grasp", "peak_u")}
-            self._acc_int = {k: np.zeros(B, dtype=np.int64) for k in ("count", "collision_steps",
-                                                                       "collision_substeps")}
+            self._acc_rows = np.zeros((len(ACC_TERMS), B))
+            self._count_rows = np.zeros((len(ACC_COUNTS), B), dtype=np.int64)
         for arr in ("_sigma", "_rate", "count", "steps"):
             setattr(self, arr, getattr(self, arr).copy())
         self._sigma[index] = self._sig_init[index]
@@ -238,10 +236,13 @@ class TransportTask:
         )
         self.count[index] = 0
         self.steps[index] = 0
-        for acc in (self._acc, self._acc_int):
-            for key in acc:
-                acc[key] = acc[key].copy()
-                acc[key][index] = 0
+        # the accumulators: copies with the envs' columns zeroed, updated in place by the steps
+        self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
+        self._acc_rows[:, index] = 0.0
+        self._count_rows[:, index] = 0
+        self._acc = dict(zip(ACC_TERMS, self._acc_rows, strict=True))  # rows by name (views)
+        self._acc_int = dict(zip(ACC_COUNTS, self._count_rows, strict=True))
+        self._denom = np.maximum(2.0 * self._n_edges, 1.0)
         rows = slice(None) if full or self._refs is None else index
         refs, following = self._references(rows)
         if isinstance(rows, slice):
@@ -273,7 +274,7 @@ class TransportTask:
         valid = self.obstacles.valid[rows]
         step = T * v_s
         near = np.zeros((R, H + 1), dtype=bool)
-        if valid.any():
+        if valid.shape[1] and valid.any():
             near = self._detect(rows, sigma, step, end, valid)
         scales, rates, following = formation_schedule(self.count[rows], near, self._tr_L[rows],
                                            self._tr_a[rows], self._tr_b[rows], T)  # (R, H + 1)
@@ -358,7 +359,7 @@ class TransportTask:
             s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
             self.terminate_on_collision)
         err, force, env = t["err"], t["force"], t["env"]
-        denom = np.maximum(2.0 * self._n_edges, 1.0)
+        denom = self._denom
         delivered, failure = env["delivered"] > 0, env["failure"].astype(np.int64)
         sat = t["saturation"]
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
@@ -367,19 +368,8 @@ class TransportTask:
         shared = dict(sync_error=env["sync_max"], formation_error=env["gap_sum"] / denom,
                       formation_scale=refs.scale, object_to_end=env["object_to_end"],
                       object_centroid_gap=env["centroid_gap"])
-        acc, acc_i = self._acc, self._acc_int
-        for key, term in (("ee_err", "mean_sq_ee"), ("base_err", "mean_sq_base"),
-                          ("ee_vel_err", "mean_sq_ee_vel"), ("base_vel_err", "mean_sq_base_vel")):
-            acc[key] = acc[key] + env[term]
-        acc["sync_err"] = acc["sync_err"] + env["sync_sq"] / denom
-        acc["formation_err"] = acc["formation_err"] + env["gap_sq"] / denom
-        acc["saturation"] = acc["saturation"] + env["saturation"]
-        acc["peak_force"] = np.maximum(acc["peak_force"], env["peak_force"])
-        acc["peak_grasp"] = np.maximum(acc["peak_grasp"], env["peak_grasp"])
-        acc["peak_u"] = np.maximum(acc["peak_u"], env["peak_u"] * self._u_max)
-        acc_i["count"] = acc_i["count"] + 1
-        acc_i["collision_steps"] = acc_i["collision_steps"] + (env["colliding"] > 0)
-        acc_i["collision_substeps"] = acc_i["collision_substeps"] + c.substeps
+        accumulate(t["env_rows"], denom, self._u_max, np.ascontiguousarray(c.substeps, np.int64),
+                   self._acc_rows, self._count_rows)
         return StepOutcome(t["rewards"], t["rows"], per_agent, shared, delivered | (failure > 0),
                            delivered, failure)
 
