@@ -235,6 +235,15 @@ def _obstacle_slots(out, start, k, points, centre, half, yaw, valid
                 out[b, i, at + 3] = dist[best]
 
 
+@numba.njit(nogil=True, inline="always")
+def _preview_rows(out, e, i, at, src, x0, y0):  # pragma: no cover - compiled
+    """Rows 1 .. H of a preview field starting at ``at``: ``src[e, j, i] - (x0, y0)``."""
+    for j in range(src.shape[1]):
+        q = at + 2 * (j + 1)
+        out[e, i, q] = src[e, j, i, 0] - x0
+        out[e, i, q + 1] = src[e, j, i, 1] - y0
+
+
 @numba.njit(nogil=True)
 def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm, e_pos,
           e_vel, e_acc, ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base,
@@ -245,7 +254,7 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
     ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and ``nb_mask`` the graph
     (B, n, n); otherwise both are per env and slot (B, n, M); a mask is 1/0 (float) or bool."""
     B, n = ee_pos.shape[0], ee_pos.shape[1]
-    H, k, M = ep_pos.shape[1], arm.shape[2], nb_idx.shape[2]
+    k, M = arm.shape[2], nb_idx.shape[2]
     (o_ee, o_eev, o_b, o_bv, o_h, o_arm, o_erp, o_erv, o_era, o_brp, o_brv, o_bra, o_sig,
      o_sc, o_tl, o_nb, o_ob, o_obj, o_gr) = starts
     for e in range(B):
@@ -270,24 +279,11 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
             else:
                 out[e, i, o_h] = math.cos(heading[e, i])
                 out[e, i, o_h + 1] = math.sin(heading[e, i])
-            # the preview rows, each field written in order
-            ex, ey, bx, by = ee_pos[e, i, 0], ee_pos[e, i, 1], base_pos[e, i, 0], base_pos[e, i, 1]
-            for j in range(H):
-                q = 2 * (j + 1)
-                out[e, i, o_erp + q] = ep_pos[e, j, i, 0] - ex
-                out[e, i, o_erp + q + 1] = ep_pos[e, j, i, 1] - ey
-            for j in range(H):
-                q = 2 * (j + 1)
-                out[e, i, o_erv + q] = ep_vel[e, j, i, 0]
-                out[e, i, o_erv + q + 1] = ep_vel[e, j, i, 1]
-            for j in range(H):
-                q = 2 * (j + 1)
-                out[e, i, o_brp + q] = bp_pos[e, j, i, 0] - bx
-                out[e, i, o_brp + q + 1] = bp_pos[e, j, i, 1] - by
-            for j in range(H):
-                q = 2 * (j + 1)
-                out[e, i, o_brv + q] = bp_vel[e, j, i, 0]
-                out[e, i, o_brv + q + 1] = bp_vel[e, j, i, 1]
+            # the preview rows, each field written in order (positions relative to the robot's)
+            _preview_rows(out, e, i, o_erp, ep_pos, ee_pos[e, i, 0], ee_pos[e, i, 1])
+            _preview_rows(out, e, i, o_erv, ep_vel, 0.0, 0.0)
+            _preview_rows(out, e, i, o_brp, bp_pos, base_pos[e, i, 0], base_pos[e, i, 1])
+            _preview_rows(out, e, i, o_brv, bp_vel, 0.0, 0.0)
             for j in range(k):
                 out[e, i, o_arm + j] = wrap_angle(arm[e, i, j])
             out[e, i, o_sig] = sig_ee[e, i]
