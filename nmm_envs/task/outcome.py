@@ -2,7 +2,8 @@
 
 The data types and names of :mod:`nmm_envs.task.transport` (which re-exports them): the reward
 terms and their weights, the per-agent and shared step metrics, the episode summary's keys, the
-failure codes, the batched :class:`References` and :class:`StepOutcome`.
+failure codes, the batched :class:`References` (whose preview is a :class:`PreviewState`, its
+fields read at the first access) and :class:`StepOutcome`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""A batch's served references in one compiled pass (numba): baseline state and eq. 23's nodes.
+"""A batch's served references in compiled passes (numba): eq. 26's formation schedule, and the
+baseline state and eq. 23's nodes of every served step.
 
 For batches whose baselines are data (:mod:`.baseline_kernel`), every node of both structures
 (EE: rigid, base: uniformly scaled) at the current step and the H preview steps is computed
@@ -6,7 +7,9 @@ point by point -- the preview sigma ``min(sigma + j T v_s, sigma_end)``, the bas
 there (:func:`~.baseline_kernel.state_point`) and the node formulas
 (:func:`~.node_kernel.node_point`) -- without intermediate baseline arrays. The rates are the
 ones :mod:`.transport` documents: the current row's actual sigma_dot, ``v_s`` in the preview
-rows below the end and 0 from there on; sigma_ddot and Yddot are 0.
+rows below the end and 0 from there on; sigma_ddot and Yddot are 0. The step's pass
+(``full=False``) writes the preview's positions and velocities only; the rest of the preview
+comes from a full pass when first read (:class:`~.outcome.PreviewState`).
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""The transport task's per-step score terms as one compiled loop (numba): the one home of their
-formulas (:meth:`~.transport.TransportTask._score` owns what they mean and how they combine).
+"""The transport task's per-step score terms and episode sums as compiled loops (numba): the one
+home of their formulas (:meth:`~.transport.TransportTask._score` owns what they mean and how
+they combine).
 
 Pairwise (graph) terms, for every env and pair of robots: the path-parameter differences
 ``dsm = sigma_ee,i - sigma_ee,j`` and ``dsb`` (bases), each agent's synchronisation penalty
