@@ -206,7 +206,9 @@ def test_advance_sigmas_is_eq27_on_both_structures():
     nodes = [rng.normal(size=(B, n, 2)) for _ in range(4)]
     robots = [rng.normal(size=(B, n, 2)) for _ in range(4)]
     phi = [rng.uniform(-3, 3, (B, n)) for _ in range(2)]
-    new, rate = advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, phi)
+    tangent = [np.stack([np.cos(p), np.sin(p)], -1) for p in phi]
+    new, rate = advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots,
+                               tangent)
     for k in range(2):  # EE structure, base structure
         dl = np.concatenate([nodes[k] - robots[k], nodes[k + 2] - robots[k + 2]], -1)
         t = np.stack([np.cos(phi[k]), np.sin(phi[k])], -1)
@@ -276,6 +278,18 @@ def test_served_references_equal_baseline_then_nodes(which_kind):
     np.testing.assert_array_equal(phi, b.phi)
     want = preview_nodes(b, ee_off, base_off, rate, v_s, end, scales, rates)
     np.testing.assert_allclose(nodes, want, rtol=1e-14, atol=1e-15)
+    # the step's pass (the preview's positions and velocities only) gives the same values, and
+    # the current nodes' unit tangents: (cos phi, sin phi) to rounding
+    tangent = np.empty((R, 2, n, 2))
+    _, _, fast = served_references(*batch.compiled(), sigma, step, end, rate, v_s, ee_off,
+                                   base_off, scales, rates, full=False, tangent_out=tangent)
+    np.testing.assert_array_equal(fast[:2], nodes[:2])
+    np.testing.assert_array_equal(fast[2:, :, :, 0], nodes[2:, :, :, 0])
+    np.testing.assert_allclose(tangent, np.stack([np.cos(phi[:, :, 0]), np.sin(phi[:, :, 0])],
+                                                 -1), rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="tangent_out must be"):
+        served_references(*batch.compiled(), sigma, step, end, rate, v_s, ee_off, base_off,
+                          scales, rates, tangent_out=np.empty((R, 2, n, 3)))
 
 
 def test_formation_schedule_counts_up_on_detections_and_down_otherwise():
@@ -317,10 +331,10 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
     for _ in range(20):
         env.step(rng.uniform(-1, 1, (4, 3, 4)))
     task = env.core.task
-    lazy, _ = task._references(slice(None))
+    lazy, _, _ = task._references(slice(None))
     clone = pickle.loads(pickle.dumps(lazy))
     monkeypatch.setattr(task.baselines, "compiled", lambda rows=slice(None): None)
-    eager, _ = task._references(slice(None))
+    eager, _, _ = task._references(slice(None))
     for name in ("ee_preview", "base_preview"):
         a, b, c = getattr(lazy, name), getattr(eager, name), getattr(clone, name)
         assert type(object.__getattribute__(a, "acc")) is Deferred  # nothing computed yet

@@ -52,7 +52,7 @@ def increments(dl, phi, nominal, gamma, w_pos, w_vel, min_rate, max_rate):
     return inc.reshape(shape), clipped.reshape(shape)
 
 
-def advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, phi):
+def advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, tangent):
     """The env's eq. 27 step for both structures: new sigmas and their rates.
 
     Parameters
@@ -65,8 +65,8 @@ def advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, p
         ``T v_s``, the gain and the weights of each env (bounds: 0 and 2 nominal).
     nodes, robots : sequence of 4 ndarrays (B, n, 2)
         Reference and state: EE position, base position, EE velocity, base velocity.
-    phi : sequence of 2 ndarrays (B, n)
-        The EE and base nodes' tangent angles.
+    tangent : sequence of 2 ndarrays (B, n, 2)
+        The EE and base nodes' unit tangents ``(cos phi, sin phi)``.
 
     Returns
     -------
@@ -74,27 +74,27 @@ def advance_sigmas(sigma, end, T, nominal, gamma, w_pos, w_vel, nodes, robots, p
         ``min(sigma + increment, end)`` and ``(new - old) / T`` (1/s).
     """
     new, rate = np.empty_like(sigma), np.empty_like(sigma)
-    _advance(sigma, end, float(T), nominal, gamma, w_pos, w_vel, *nodes, *robots, *phi, new,
+    _advance(sigma, end, float(T), nominal, gamma, w_pos, w_vel, *nodes, *robots, *tangent, new,
              rate)
     return new, rate
 
 
 @numba.njit(nogil=True)
 def _advance(sigma, end, T, nominal, gamma, w_pos, w_vel, nm, nb, nvm, nvb, xm, xb, vm, vb,
-             phm, phb, new, rate):  # pragma: no cover - compiled
+             tm, tb, new, rate):  # pragma: no cover - compiled
     B, _, n = sigma.shape
     for b in range(B):
         for st in range(2):
             for i in range(n):
                 if st == 0:
-                    ang = phm[b, i]
+                    c, s = tm[b, i, 0], tm[b, i, 1]
                     d0, d1 = nm[b, i, 0] - xm[b, i, 0], nm[b, i, 1] - xm[b, i, 1]
                     d2, d3 = nvm[b, i, 0] - vm[b, i, 0], nvm[b, i, 1] - vm[b, i, 1]
                 else:
-                    ang = phb[b, i]
+                    c, s = tb[b, i, 0], tb[b, i, 1]
                     d0, d1 = nb[b, i, 0] - xb[b, i, 0], nb[b, i, 1] - xb[b, i, 1]
                     d2, d3 = nvb[b, i, 0] - vb[b, i, 0], nvb[b, i, 1] - vb[b, i, 1]
-                inc, _ = increment_point(math.cos(ang), math.sin(ang), d0, d1, d2, d3,
+                inc, _ = increment_point(c, s, d0, d1, d2, d3,
                                          nominal[b], gamma[b], w_pos[b], w_vel[b], 0.0, 2.0)
                 old = sigma[b, st, i]
                 s = min(old + inc, end[b])

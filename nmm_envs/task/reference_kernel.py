@@ -26,7 +26,7 @@ __all__ = ["formation_schedule", "served_references"]
 
 
 def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, base_off,
-                      scales, scale_rates, full: bool = True):
+                      scales, scale_rates, full: bool = True, tangent_out=None):
     """Sigmas, tangent angles and nodes of both structures now and H steps ahead.
 
     Parameters
@@ -45,6 +45,9 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
         False: the preview steps (1 .. H) get their positions and velocities only; their
         sigmas, tangent angles, accelerations and dGamma/dsigma are left unset (garbage), for
         a caller that computes them later with ``full=True`` if they are read.
+    tangent_out : ndarray (R, 2, n, 2), optional
+        Receives the current nodes' unit tangents ``(cos phi, sin phi)`` (the same values the
+        node formulas use).
 
     Returns
     -------
@@ -62,11 +65,16 @@ def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, 
     M = np.shape(scales)[1]
     sig, phi = np.empty((R, 2, M, n)), np.empty((R, 2, M, n))
     nodes = np.empty((4, R, 2, M, n, 2))
+    tangent = np.empty((R, 2, n, 2)) if tangent_out is None else tangent_out
+    if (tangent.shape != (R, 2, n, 2) or tangent.dtype != np.float64
+            or not tangent.flags.c_contiguous):
+        raise ValueError(f"tangent_out must be a C-contiguous float64 array of shape "
+                         f"{(R, 2, n, 2)}")
     bad = _SERVED[kind](f(which, np.int64), *kernel_args(kind, params), f(sigma, np.float64),
                   f(step, np.float64), f(end, np.float64), f(rate, np.float64),
                   f(v_s, np.float64), f(ee_off, np.float64), f(base_off, np.float64),
                   f(scales, np.float64), f(scale_rates, np.float64), bool(full), sig, phi,
-                  nodes)
+                  nodes, tangent)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     return sig, phi, nodes
@@ -128,7 +136,8 @@ def _served_for(kind: int):
 
     @numba.njit(nogil=True, error_model="numpy")
     def served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, step, end, rate, v_s, ee_off,
-               base_off, scales, srates, full, sig, phi, out):  # pragma: no cover - compiled
+               base_off, scales, srates, full, sig, phi, out, tangent
+               ):  # pragma: no cover - compiled
         R, _, M, n = sig.shape
         bad = 0
         a0 = a1 = b0 = b1 = c0 = c1 = ang = ra = rb = sq = 0.0
@@ -161,6 +170,8 @@ def _served_for(kind: int):
                             a0, a1, b0, b1, c0, c1)
                         out[0, r, st, j, i, 0], out[0, r, st, j, i, 1] = px, py
                         out[1, r, st, j, i, 0], out[1, r, st, j, i, 1] = vx, vy
+                        if j == 0:
+                            tangent[r, st, i, 0], tangent[r, st, i, 1] = c, s
                         if full or j == 0:
                             sig[r, st, j, i], phi[r, st, j, i] = x, ang
                             out[2, r, st, j, i, 0], out[2, r, st, j, i, 1] = ax, ay

@@ -244,13 +244,13 @@ class TransportTask:
         self._acc_int = dict(zip(ACC_COUNTS, self._count_rows, strict=True))
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
         rows = slice(None) if full or self._refs is None else index
-        refs, following = self._references(rows)
+        refs, following, tangent = self._references(rows)
         if isinstance(rows, slice):
-            self._refs, self._next_count = refs, following
+            self._refs, self._next_count, self._tangent = refs, following, tangent
         else:
             self._refs = _splice(self._refs, rows, refs)
-            self._next_count = self._next_count.copy()
-            self._next_count[rows] = following
+            self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
+            self._next_count[rows], self._tangent[rows] = following, tangent
         return self._refs
 
     @property
@@ -266,8 +266,8 @@ class TransportTask:
         return self._sigma[:, 1]
 
     def _references(self, rows):
-        """References now and H steps ahead, and the transform's count at the next step, for
-        ``rows``."""
+        """References now and H steps ahead, the transform's count at the next step and the
+        current nodes' unit tangents (R, 2, n, 2), for ``rows``."""
         H, T = self.horizon, self.T
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
@@ -283,7 +283,8 @@ class TransportTask:
         if compiled is not None:
             # the preview's positions and velocities now, its other fields when first read
             args = (*compiled, sigma, step, end, rate, v_s, ee_off, base_off, scales, rates)
-            sig, phi, nodes = served_references(*args, full=False)
+            tangent = np.empty((R, 2, self.n, 2))  # the current nodes' (cos phi, sin phi)
+            sig, phi, nodes = served_references(*args, full=False, tangent_out=tangent)
             full = _FullPass(args)
             ee, base = (ReferenceState(sig[:, k, 0], *nodes[:, :, k, 0], phi[:, k, 0])
                         for k in (0, 1))
@@ -293,7 +294,7 @@ class TransportTask:
                 for k in (0, 1))
             refs = References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
                               sigma[:, 1].copy())
-            return refs, following
+            return refs, following, tangent
         sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                          end[:, None, None, None])  # (R, 2, H + 1, n)
         b = self.baselines.evaluate(sig, rows)
@@ -304,7 +305,8 @@ class TransportTask:
         refs = References(_ref_rows(ee, cur), _ref_rows(base, cur), _ref_rows(ee, ahead),
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
                           sigma[:, 1].copy())
-        return refs, following
+        tangent = np.stack([np.cos(phi[:, :, 0]), np.sin(phi[:, :, 0])], axis=-1)
+        return refs, following, tangent
 
     def _detect(self, rows, sigma, step, end, valid) -> np.ndarray:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
@@ -342,10 +344,10 @@ class TransportTask:
             self._sigma, self._sigma_end, T, T * self._v_s, self._gamma, self._w_pos,
             self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
-            (refs.ee.phi, refs.base.phi))
+            (self._tangent[:, 0], self._tangent[:, 1]))
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
-        self._refs, self._next_count = self._references(slice(None))
+        self._refs, self._next_count, self._tangent = self._references(slice(None))
         return self._score(new, self._refs, actions, clipped)
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
