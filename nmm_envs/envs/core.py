@@ -118,7 +118,10 @@ class TransportCore:
         self._u_max = np.full(B, first.u_max)
         self.state = None
         self.obs = None
-        self._fixed_init = self._fixed_config = None  # the fixed scenario's, built once
+        # a fixed scenario's world config and start state, built once for every reset
+        fixed = config.scenario
+        self._fixed_config = None if fixed is None else fixed.world_config()
+        self._fixed_init = None if fixed is None else fixed.team_init()
 
     def _cycles_of(self, sc: Scenario) -> int:
         return int(self.config.max_cycles or sc.max_cycles)
@@ -153,7 +156,7 @@ class TransportCore:
             sc = sample_scenario(rng, self.config.procedural_config)
         else:
             sc = self.config.scenario
-        init = self._team_init(sc)
+        init = self._fixed_init if sc is self.config.scenario else sc.team_init()
         noise = self.config.init_noise
         if noise > 0:
             n = sc.n_robots
@@ -164,21 +167,11 @@ class TransportCore:
             )
         return sc, init
 
-    def _team_init(self, sc: Scenario) -> TeamInit:
-        """The scenario's start state (built once for the batch's fixed scenario)."""
-        if sc is not self.config.scenario:
-            return sc.team_init()
-        if self._fixed_init is None:
-            self._fixed_init = sc.team_init()
-        return self._fixed_init
-
     def reset_envs(self, index) -> None:
         """Start the envs ``index`` again (drawing from their generators); observations follow."""
         index = np.asarray(index, dtype=np.int64).ravel()
         drawn = [self._draw(int(b)) for b in index]
         scs = [sc for sc, _ in drawn]
-        if self._fixed_config is None and self.config.scenario is not None:
-            self._fixed_config = self.config.scenario.world_config()
         configs = [self._fixed_config if sc is self.config.scenario else sc.world_config()
                    for sc in scs]
         inits = [init for _, init in drawn]

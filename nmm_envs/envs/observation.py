@@ -298,7 +298,7 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
                     w = 1.0 if nb_mask[e, i, m] else 0.0
                     j = nb_idx[e, i, m]
                 at = o_nb + 11 * m  # NEIGHBOUR_FIELDS order
-                out[e, i, at] = w * w
+                out[e, i, at] = w
                 for d in range(2):
                     out[e, i, at + 1 + d] = (ee_pos[e, j, d] - ee_pos[e, i, d]) * w
                     out[e, i, at + 3 + d] = ee_vel[e, j, d] * w

@@ -202,7 +202,7 @@ def _heading_one(p, vx, vy, ux, uy, duration, d, S):  # pragma: no cover - compi
     return p
 
 
-@numba.njit(nogil=True, fastmath={"contract"})  # fused multiply-adds (results within 1e-15)
+@numba.njit(nogil=True, fastmath={"contract"})  # fused multiply-adds (module docstring)
 def _heading_kernel(phi, cs, v0, u, duration, d, S, wrap, out, cs_out, with_cs
                     ):  # pragma: no cover - compiled
     # with_cs: cs (N, 2) holds cos / sin of phi; those of the results go to cs_out

@@ -189,7 +189,6 @@ class BatchIdealWorld:
         z2, zb = np.zeros((B, n, 2)), np.zeros((B, n), dtype=bool)
         self._ee_pos = self._ee_vel = self._base_pos = self._base_vel = z2
         self._heading = np.zeros((B, n))
-        self._heading_dir = heading_direction(self._heading)  # cos, sin (B, n, 2)
         self._zeros = np.zeros((B, n))
         self._zeros.flags.writeable = False
         self._reach_flag = self.out_of_reach = zb
@@ -271,7 +270,7 @@ class BatchIdealWorld:
             valid[:, None, :]
         )
         self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
-        self._heading_dir = heading_direction(self._heading)
+        self._heading_dir = heading_direction(self._heading)  # cos, sin (B, n, 2)
         rows = slice(None) if len(index) == self.num_envs or self._out is None else index
         self._store(rows, self._derive(rows))
         return self.state()

@@ -115,17 +115,23 @@ def formation_schedule(count, near, L, a, b, T: float):
     return scales, rates, following
 
 
+@numba.njit(nogil=True, inline="always")
+def _scale_at(c, a, b, L):  # pragma: no cover - compiled
+    """``a (1 - b clip(c, 0, L) / L)``."""
+    return a * (1.0 - b * min(max(float(c), 0.0), L) / L)
+
+
 @numba.njit(nogil=True, error_model="numpy")
 def _schedule(count, near, L, a, b, T, scales, rates, following):  # pragma: no cover - compiled
     R, M = near.shape
     for r in range(R):
         c = count[r]
-        prev = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
+        prev = _scale_at(c, a[r], b[r], L[r])
         for j in range(M):
             c = int(min(c + 1.0, L[r])) if near[r, j] else max(c - 1, 0)
             if j == 0:
                 following[r] = c
-            y = a[r] * (1.0 - b[r] * min(max(float(c), 0.0), L[r]) / L[r])
+            y = _scale_at(c, a[r], b[r], L[r])
             scales[r, j], rates[r, j] = prev, (y - prev) / T
             prev = y
 

@@ -240,8 +240,6 @@ class TransportTask:
         self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
-        self._acc = dict(zip(ACC_TERMS, self._acc_rows, strict=True))  # rows by name (views)
-        self._acc_int = dict(zip(ACC_COUNTS, self._count_rows, strict=True))
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
         rows = slice(None) if full or self._refs is None else index
         refs, following, tangent = self._references(rows)
@@ -276,8 +274,8 @@ class TransportTask:
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.shape[1] and valid.any():
             near = self._detect(rows, sigma, step, end, valid)
-        scales, rates, following = formation_schedule(self.count[rows], near, self._tr_L[rows],
-                                           self._tr_a[rows], self._tr_b[rows], T)  # (R, H + 1)
+        scales, rates, following = formation_schedule(  # (R, H + 1), (R, H + 1), (R,)
+            self.count[rows], near, self._tr_L[rows], self._tr_a[rows], self._tr_b[rows], T)
         ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
         compiled = self.baselines.compiled(rows)
         if compiled is not None:
@@ -288,10 +286,10 @@ class TransportTask:
             full = _FullPass(args)
             ee, base = (ReferenceState(sig[:, k, 0], *nodes[:, :, k, 0], phi[:, k, 0])
                         for k in (0, 1))
+            deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
             ee_ahead, base_ahead = (
-                PreviewState(Deferred(full, k), nodes[0, :, k, 1:], nodes[1, :, k, 1:],
-                             Deferred(full, k), Deferred(full, k), Deferred(full, k))
-                for k in (0, 1))
+                PreviewState(d, nodes[0, :, k, 1:], nodes[1, :, k, 1:], d, d, d)
+                for k, d in enumerate(deferred))
             refs = References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
                               sigma[:, 1].copy())
             return refs, following, tangent
@@ -380,16 +378,18 @@ class TransportTask:
 
         Keys ``SUMMARY_KEYS``; ``failure`` is the failure's name or None.
         """
-        acc, acc_i = self._acc, self._acc_int
-        k = max(int(acc_i["count"][b]), 1)
-        out = {f"rms_{name}": float(np.sqrt(acc[name][b] / k)) for name in _SUMS}
+        # env b's column of the accumulators, by row name
+        acc = dict(zip(ACC_TERMS, self._acc_rows[:, b].tolist(), strict=True))
+        acc_i = dict(zip(ACC_COUNTS, self._count_rows[:, b].tolist(), strict=True))
+        k = max(acc_i["count"], 1)
+        out = {f"rms_{name}": float(np.sqrt(acc[name] / k)) for name in _SUMS}
         out.update(
-            saturation_fraction=float(acc["saturation"][b]) / k,
-            collision_steps=int(acc_i["collision_steps"][b]),
-            collision_substeps=int(acc_i["collision_substeps"][b]),
-            peak_internal_force=float(acc["peak_force"][b]),
-            peak_grasp_force=float(acc["peak_grasp"][b]),
-            peak_abs_u=float(acc["peak_u"][b]),
+            saturation_fraction=acc["saturation"] / k,
+            collision_steps=acc_i["collision_steps"],
+            collision_substeps=acc_i["collision_substeps"],
+            peak_internal_force=acc["peak_force"],
+            peak_grasp_force=acc["peak_grasp"],
+            peak_abs_u=acc["peak_u"],
             delivered=bool(delivered),
             failure=FAILURES[int(failure)],
             steps=int(self.steps[b]),
