@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -127,6 +129,15 @@ def test_bad_input_names_the_env_index_and_agent():
     bad[2, 1, 3] = np.inf
     with pytest.raises(ValueError, match="env 2, agent 'nmm_1'"):
         env.step(bad)
+    huge = np.full((4, 3, 4), 1.5e308)  # finite, though their sum overflows: clipped, not refused
+    huge[0, 2, 1] = -1.5e308
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # and no overflow warning on the way
+        *_, infos = env.step(huge)
+    assert (infos["clipped"] == 4).all()
+    huge[3, 0, 0] = -np.inf  # an inf among huge entries is still named
+    with pytest.raises(ValueError, match="env 3, agent 'nmm_0'"):
+        env.step(huge)
     for junk in (np.full((4, 3, 4), "a"), np.zeros((4, 3, 4), dtype=bool),
                  np.zeros((4, 3, 4), dtype=complex), np.zeros((4, 3, 4), dtype=object)):
         with pytest.raises(TypeError, match="actions"):

@@ -23,12 +23,11 @@ default backend here is ``"ideal"``, the one that batches.
 
 from __future__ import annotations
 
-import math
-
 import gymnasium
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from ..sim.config import all_finite
 from ..task.transport import FAILURES, REWARD_TERMS, SUMMARY_KEYS
 from .core import TransportCore
 from .options import check_seed, core_config
@@ -63,12 +62,10 @@ def as_batch_actions(actions, B: int, agents: list[str]) -> np.ndarray:
         if arr.shape != (B, n, 4):
             raise ValueError(f"actions must have shape ({B}, {n}, 4) (envs, agents, 4), "
                              f"got {arr.shape}")
-    if not math.isfinite(arr.sum()):  # one pass; a sum that overflows is checked entry-wise
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            b, i = (int(x[0]) for x in np.nonzero(bad.any(axis=2)))
-            raise ValueError(f"actions contain NaN or inf in env {b}, agent {agents[i]!r}: "
-                             f"{arr[b, i].tolist()}")
+    if not all_finite(arr):
+        b, i = (int(x[0]) for x in np.nonzero(~np.isfinite(arr).all(axis=2)))
+        raise ValueError(f"actions contain NaN or inf in env {b}, agent {agents[i]!r}: "
+                         f"{arr[b, i].tolist()}")
     return arr
 
 

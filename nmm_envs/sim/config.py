@@ -14,6 +14,7 @@ import numpy as np
 from .robot import RobotParams
 
 __all__ = [
+    "all_finite",
     "readonly_array",
     "BoxObstacle",
     "Disturbance",
@@ -21,6 +22,16 @@ __all__ = [
     "TeamInit",
     "WorldConfig",
 ]
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry of the float array ``arr`` is finite: one summing pass, entry by
+    entry only when the sum is not finite (a NaN or inf, or finite entries whose sum overflows,
+    which then pass without a warning)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if math.isfinite(arr.sum()):
+            return True
+    return bool(np.isfinite(arr).all())
 
 
 def readonly_array(value, shape, name: str) -> np.ndarray:

@@ -80,7 +80,7 @@ import numba
 import numpy as np
 
 from .batch_state import BatchState
-from .config import TeamInit, WorldConfig
+from .config import TeamInit, WorldConfig, all_finite
 from .dynamics import NominalModel
 from .geometry2d import base_footprint
 from .heading import (
@@ -396,11 +396,9 @@ def _commands(value, shape: tuple, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array of shape {shape}: {exc}") from None
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not math.isfinite(arr.sum()):  # one pass; a sum that overflows is checked entry-wise
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            b, i = np.nonzero(bad.any(axis=2))
-            raise ValueError(f"{name} contains NaN or inf in env {int(b[0])}, robot {int(i[0])}")
+    if not all_finite(arr):
+        b, i = np.nonzero(~np.isfinite(arr).all(axis=2))
+        raise ValueError(f"{name} contains NaN or inf in env {int(b[0])}, robot {int(i[0])}")
     return arr
 
 
