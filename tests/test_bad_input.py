@@ -159,6 +159,50 @@ def test_integer_and_float32_actions_work(env):
     assert infos["nmm_2"]["clipped"] == 1 and infos["nmm_0"]["clipped"] == 0
 
 
+@pytest.mark.parametrize("fmt", ["flat", "dict"])
+@pytest.mark.parametrize("bad, match", [
+    (np.array([0.0, math.inf]), "NaN or inf"), (np.array([0.0, math.nan]), "NaN or inf"),
+    (np.zeros(3), "shape"), (np.zeros((2, 1)), "shape"),
+])
+def test_float_array_actions_are_checked_like_any_other(fmt, bad, match):
+    """Float ndarrays take the common case's quick path; a bad one still gets the named error."""
+    e = make(action_format=fmt)
+    e.reset(seed=0)
+    if fmt == "flat":
+        acts = {a: np.zeros(4) for a in e.agents}
+        acts["nmm_1"] = np.concatenate([bad, bad]) if bad.ndim == 1 and len(bad) == 2 else bad
+    else:
+        acts = {a: {"task": np.zeros(2), "null": np.zeros(2)} for a in e.agents}
+        acts["nmm_1"] = {"task": np.zeros(2), "null": bad}
+    with pytest.raises(ValueError, match=match) as err:
+        e.step(acts)
+    assert "nmm_1" in str(err.value)
+    e.close()
+
+
+@pytest.mark.parametrize("fmt", ["flat", "dict"])
+def test_float_arrays_and_lists_step_alike(fmt):
+    """The quick path for float ndarrays gives exactly what the checked path gives for lists."""
+    envs = [make(action_format=fmt) for _ in range(2)]
+    for e in envs:
+        e.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        raw = {a: rng.uniform(-1.5, 1.5, 4).astype(np.float32) for a in envs[0].agents}
+        if fmt == "flat":
+            fast, slow = raw, {a: v.tolist() for a, v in raw.items()}
+        else:
+            fast = {a: {"task": v[:2], "null": v[2:]} for a, v in raw.items()}
+            slow = {a: {"task": v[:2].tolist(), "null": v[2:].tolist()} for a, v in raw.items()}
+        out_fast, out_slow = envs[0].step(fast), envs[1].step(slow)
+        for a in raw:
+            np.testing.assert_array_equal(out_fast[0][a], out_slow[0][a])
+            assert out_fast[1][a] == out_slow[1][a]
+            assert out_fast[4][a] == out_slow[4][a]
+    for e in envs:
+        e.close()
+
+
 def test_central_action_rejects_strings():
     c = CentralTransportEnv(backend="ideal")
     c.reset(seed=0)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from nmm_envs.task.geometry import formation_detections, signed_distance_to_boxes
-from nmm_envs.task.score_kernel import step_terms
+from nmm_envs.task.score_kernel import ENV_TERMS, step_terms
 
 
 @pytest.mark.parametrize("n", [1, 2, 5])
@@ -27,10 +27,10 @@ def test_graph_terms_equal_the_pairwise_formulas(n):
     # the graph terms of the step score: references = the errors, states = 0
     zero, z = np.zeros((B, n, 2)), np.zeros((B, n))
     t = step_terms([zero] * 4, list(diff.transpose(1, 0, 2, 3)), sm, sb, adj, edges,
-                   z.astype(bool), zero, np.zeros((B, n, 4)), z, np.ones(8), 400.0,
+                   [z.astype(bool)] * 3, zero, np.zeros((B, n, 4)), z, np.ones(8), 400.0,
                    np.zeros((B, 3)), np.ones(B, bool), z, zero, np.zeros((B, 2)), np.ones(B),
                    np.ones(B), False)
-    env = t["env"]
+    env = dict(zip(ENV_TERMS, t["env"], strict=True))
     sync_i, sync_max, sync_sq = t["sync"], env["sync_max"], env["sync_sq"]
     gap_sum, gap_sq = env["gap_sum"], env["gap_sq"]
     dsm, dsb = sm[:, :, None] - sm[:, None, :], sb[:, :, None] - sb[:, None, :]
@@ -165,7 +165,10 @@ def test_step_terms_equal_the_reward_formulas(terminate):
     end = pose[:, :2] + rng.normal(size=(B, 2)) * 0.01
     end[0] = pose[0, :2]
     tol, sigma_end = np.full(B, 0.02), np.full(B, 10.0)
-    t = step_terms(own, ref, sm, sb, adj, edges, collided, internal, actions, clipped, w, 400.0,
+    part = rng.integers(0, 3, (B, n))  # which contact flag marks a colliding robot
+    contacts = [collided & (part == k) for k in range(3)]
+    contacts[1] = contacts[1] | contacts[0]  # a robot with two flags counts once
+    t = step_terms(own, ref, sm, sb, adj, edges, contacts, internal, actions, clipped, w, 400.0,
                    pose, intact, peak, ee_off, end, tol, sigma_end, terminate)
     sq = np.stack([np.sum((r - o) ** 2, -1) for r, o in zip(ref, own, strict=True)])
     np.testing.assert_allclose(t["sq"], sq, rtol=1e-14)
@@ -184,14 +187,19 @@ def test_step_terms_equal_the_reward_formulas(terminate):
     np.testing.assert_allclose(t["rows"], rows, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(t["rewards"], rows.sum(0), rtol=1e-13, atol=1e-15)
     assert delivered[0] and not delivered[2]
-    np.testing.assert_array_equal(t["env"]["delivered"], delivered)
-    np.testing.assert_array_equal(t["env"]["failure"], failure)
+    env = dict(zip(ENV_TERMS, t["env"], strict=True))
+    np.testing.assert_array_equal(env["delivered"], delivered)
+    np.testing.assert_array_equal(t["delivered"], delivered)
+    np.testing.assert_array_equal(t["failure"], failure)
+    np.testing.assert_array_equal(t["terminated"], delivered | (failure > 0))
+    np.testing.assert_array_equal(t["collided"], collided)
+    np.testing.assert_array_equal(env["failure"], failure)
     gap = [held_at(b) - own[0][b].mean(0) for b in range(B)]
-    np.testing.assert_allclose(t["env"]["centroid_gap"], np.linalg.norm(gap, axis=-1),
+    np.testing.assert_allclose(env["centroid_gap"], np.linalg.norm(gap, axis=-1),
                                rtol=1e-12)
-    np.testing.assert_allclose([t["env"][k] for k in ("peak_force", "peak_grasp", "peak_u")],
+    np.testing.assert_allclose([env[k] for k in ("peak_force", "peak_grasp", "peak_u")],
                                [force.max(1), peak.max(1), np.abs(actions).max((1, 2))])
-    np.testing.assert_array_equal(t["env"]["colliding"], collided.sum(1))
+    np.testing.assert_array_equal(env["colliding"], collided.sum(1))
 
 
 def test_advance_sigmas_is_eq27_on_both_structures():
@@ -349,7 +357,7 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
 
 
 def test_accumulate_adds_a_step_to_the_episode_sums():
-    from nmm_envs.task.score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate
+    from nmm_envs.task.score_kernel import ACC_COUNTS, ACC_TERMS, accumulate
 
     rng = np.random.default_rng(8)
     B = 7

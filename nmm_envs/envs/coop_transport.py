@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
+from ..sim.config import all_finite
 from ..task.library import SCENARIOS, resolve_scenario
 from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
 from .backends import BACKENDS
@@ -252,6 +253,9 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         return {a: self._obs[i] for i, a in enumerate(self.agents)}
 
     def _parse_actions(self, actions) -> np.ndarray:
+        fast = self._plain_actions(actions)
+        if fast is not None:
+            return fast
         if not isinstance(actions, Mapping):
             raise ValueError(
                 f"actions must be a dict keyed by agent id, got {type(actions).__name__}"
@@ -279,6 +283,35 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             out[self._index[agent]] = vec
         return out
 
+    def _plain_actions(self, actions) -> np.ndarray | None:
+        """The common case without per-entry checks: a dict naming every live agent once, each
+        action a float ndarray of the action format's shape(s), all finite; None otherwise
+        (:meth:`_parse_actions` then checks entry by entry and names what is wrong)."""
+        agents = self.agents
+        if type(actions) is not dict or len(actions) != len(agents) or len(agents) != len(
+            self.possible_agents
+        ):
+            return None
+        try:
+            acts = [actions[a] for a in agents]
+        except KeyError:
+            return None
+        if self.action_format == "dict":
+            try:
+                acts = [x for act in acts for x in (act["task"], act["null"])
+                        if type(act) is dict and len(act) == 2]
+            except KeyError:
+                return None
+            shape = (2,)
+        else:
+            shape = (4,)
+        if len(acts) != len(agents) * (4 // shape[0]) or not all(
+            type(x) is np.ndarray and x.shape == shape and x.dtype.kind == "f" for x in acts
+        ):
+            return None
+        out = np.concatenate(acts).astype(np.float64, copy=False).reshape(len(agents), 4)
+        return out if all_finite(out) else None
+
     def step(self, actions):
         if self._finished:
             raise RuntimeError(
@@ -298,17 +331,15 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         delivered = bool(outcome.delivered[0])
         shared = {k: float(v[0]) for k, v in outcome.shared.items() if k != "object_centroid_gap"}
         shared.update(delivered=delivered, failure=failure)
-        per_agent = {key: outcome.per_agent[key][0].tolist() for key in _INFO_PER_AGENT}
-        term_rows = outcome.reward_terms[:, 0].tolist()
-        clipped_list = clipped[0].tolist()
+        per_agent = zip(*(outcome.per_agent[key][0].tolist() for key in _INFO_PER_AGENT),
+                        strict=True)
+        term_rows = outcome.reward_terms[:, 0].T.tolist()  # (n, terms)
         infos = {}
-        for i, a in enumerate(self.agents):
-            info = {
-                "reward_terms": {t: term_rows[j][i] for j, t in enumerate(REWARD_TERMS)},
-                "clipped": int(clipped_list[i]),
-            }
-            for key in _INFO_PER_AGENT:
-                info[key] = per_agent[key][i]
+        for a, terms_i, clipped_i, values in zip(self.agents, term_rows, clipped[0].tolist(),
+                                                 per_agent, strict=True):
+            info = {"reward_terms": dict(zip(REWARD_TERMS, terms_i, strict=True)),
+                    "clipped": clipped_i}
+            info.update(zip(_INFO_PER_AGENT, values, strict=True))
             info.update(shared)
             infos[a] = info
         if terminated or truncated:

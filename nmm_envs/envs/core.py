@@ -50,6 +50,23 @@ def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no 
             clipped[b, i] = c
 
 
+@numba.njit(nogil=True)
+def _tick(cycles, max_cycles, terminated):  # pragma: no cover - compiled
+    """The cycle counts after a step (B,) and the envs truncated there (B,): the count reached
+    the env's ``max_cycles`` and the env did not terminate."""
+    new = cycles + 1
+    return new, (new >= max_cycles) & ~terminated
+
+
+@numba.njit(nogil=True)
+def _time_left(cycles, T, duration):  # pragma: no cover - compiled
+    """``max(0, 1 - cycles T / duration)`` (B,): the remaining fraction of the duration."""
+    out = np.empty(cycles.shape[0])
+    for b in range(cycles.shape[0]):
+        out[b] = max(0.0, 1.0 - cycles[b] * T / duration[b])
+    return out
+
+
 def check_int(name: str, value, low: int, allow_none: bool = False):
     """``value`` as an int >= low (ValueError/TypeError naming ``name`` otherwise)."""
     if value is None and allow_none:
@@ -198,8 +215,7 @@ class TransportCore:
 
     def observe(self) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state."""
-        T = self.task.T
-        time_left = np.maximum(0.0, 1.0 - self.cycles * T / self._duration)
+        time_left = _time_left(self.cycles, float(self.task.T), self._duration)
         self.obs = self.layout.build(self.state, self.task.references, self.task.obstacles,
                                      self.task.adjacency, time_left)
         return self.obs
@@ -213,9 +229,8 @@ class TransportCore:
                        clipped, u_task, u_null)
         prev = self.state
         self.state = self.world.step(u_task, u_null)
-        self.cycles = self.cycles + 1
         outcome = self.task.advance(prev, self.state, applied, clipped)
-        truncated = (self.cycles >= self._max_cycles) & ~outcome.terminated
+        self.cycles, truncated = _tick(self.cycles, self._max_cycles, outcome.terminated)
         return outcome, truncated, clipped
 
     def close(self) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .robot import RobotParams
@@ -24,10 +25,21 @@ __all__ = [
 ]
 
 
+@numba.njit(nogil=True)
+def _finite(flat) -> bool:  # pragma: no cover - compiled
+    for x in flat:
+        if not math.isfinite(x):
+            return False
+    return True
+
+
 def all_finite(arr: np.ndarray) -> bool:
-    """Whether every entry of the float array ``arr`` is finite: one summing pass, entry by
-    entry only when the sum is not finite (a NaN or inf, or finite entries whose sum overflows,
+    """Whether every entry of the float array ``arr`` is finite. Up to 4096 entries one
+    compiled pass (no numpy reduction's fixed cost); above, one summing pass, entry by entry
+    only when the sum is not finite (a NaN or inf, or finite entries whose sum overflows,
     which then pass without a warning)."""
+    if arr.size <= 4096:
+        return _finite(arr.reshape(-1))
     with np.errstate(over="ignore", invalid="ignore"):
         if math.isfinite(arr.sum()):
             return True

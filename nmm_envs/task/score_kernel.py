@@ -63,7 +63,7 @@ def _env_graph(b, diff, sm, sb, adj, edges, sync_i, out):  # pragma: no cover - 
         sync_i[b, i] = acc
 
 
-def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
+def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, contacts, internal, actions,
                clipped, weights, force_limit, pose, intact, peak_grasp, ee_off, end, tol,
                sigma_end, terminate_on_collision):
     """Every per-step score term of B envs (n robots) in one pass.
@@ -76,8 +76,9 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
         The references' path parameters.
     adjacency, edges : ndarray (B, n, n) of bool
         The communication graph and its edges ``i < j``.
-    collided : ndarray (B, n) of bool
-        Robot touched an obstacle or another base.
+    contacts : sequence of 3 ndarrays (B, n) of bool
+        The robot's contact flags (base-obstacle, base-base, arm-obstacle): it collided when
+        any is set.
     internal : ndarray (B, n, 2)
         Internal forces, N.
     actions : ndarray (B, n, 4)
@@ -98,10 +99,12 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     Returns
     -------
     dict of ndarrays
-        ``sq`` (4, B, n) squared errors and ``err`` their square roots, ``sync`` (B, n) each
+        ``sq`` (4, B, n) squared errors and ``err`` their square roots, ``collided`` (B, n)
+        bool, ``delivered`` and ``terminated`` (B,) bool, ``failure`` (B,) int (the code of
+        :data:`~.outcome.FAILURES`), ``sync`` (B, n) each
         agent's synchronisation penalty, ``force`` (B, n) internal-force norms, ``saturation``
         (B, n) the fraction of clipped action components, ``rows`` (7, B, n) reward terms,
-        ``rewards`` (B, n) and ``env``: a dict of (B,) arrays named :data:`ENV_TERMS` -- the
+        ``rewards`` (B, n) and ``env`` (len(ENV_TERMS), B): rows named by :data:`ENV_TERMS` -- the
         graph terms, object_to_end (m), the held point's gap to the EE centroid (m), delivered
         (0/1), the failure code, the step's largest internal force, grasp force and |action|,
         the number of colliding robots, the team means of the four squared errors and the mean
@@ -111,14 +114,16 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, collided, inter
     out = dict(sq=np.empty((4, B, n)), err=np.empty((4, B, n)), sync=np.empty((B, n)),
                force=np.empty((B, n)), saturation=np.empty((B, n)), rows=np.empty((7, B, n)),
                rewards=np.empty((B, n)))
+    out.update(collided=np.empty((B, n), np.bool_), delivered=np.empty(B, np.bool_),
+               terminated=np.empty(B, np.bool_), failure=np.empty(B, np.int64))
     env = np.zeros((len(ENV_TERMS), B))  # the graph rows accumulate
-    _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, collided, internal, actions,
-          clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end, tol,
-          sigma_end, bool(terminate_on_collision), out["sync"],
+    c_bo, c_bb, c_ao = contacts
+    _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, c_bo, c_bb, c_ao, internal,
+          actions, clipped, weights, float(force_limit), pose, intact, peak_grasp, ee_off, end,
+          tol, sigma_end, bool(terminate_on_collision), out["sync"],
           out["sq"], out["err"], out["force"], out["saturation"], out["rows"], out["rewards"],
-          env)
-    out["env"] = dict(zip(ENV_TERMS, env, strict=True))
-    out["env_rows"] = env
+          env, out["collided"], out["delivered"], out["terminated"], out["failure"])
+    out["env"] = env
     return out
 
 
@@ -128,7 +133,7 @@ def accumulate(env_rows, denom, u_max, substeps, acc, counts) -> None:
     Parameters
     ----------
     env_rows : ndarray (len(ENV_TERMS), B)
-        :func:`step_terms`' per-env outputs (its ``env_rows``).
+        :func:`step_terms`' per-env outputs (its ``env``).
     denom : ndarray (B,)
         ``max(2 |E|, 1)`` of each env's graph.
     u_max : ndarray (B,)
@@ -168,13 +173,15 @@ def _accumulate(env, denom, u_max, substeps, acc, counts):  # pragma: no cover -
 
 
 @numba.njit(nogil=True)
-def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, internal, actions,
-          clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end, term_col,
-          sync_i, sq, err, force, sat, rows, rewards, env):  # pragma: no cover - compiled
+def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, c_bo, c_bb, c_ao, internal,
+          actions, clipped, w, flimit, pose, intact, peak_grasp, ee_off, end, tol, sigma_end,
+          term_col, sync_i, sq, err, force, sat, rows, rewards, env, collided, delivered_out,
+          terminated, failure_out):  # pragma: no cover - compiled
     B, n = sm.shape
     diff = np.empty((2, n, 2))  # one env's position errors at a time
     for b in range(B):
         for i in range(n):
+            collided[b, i] = c_bo[b, i] or c_bb[b, i] or c_ao[b, i]
             for k in range(4):
                 if k == 0:
                     dx, dy = rxm[b, i, 0] - xm[b, i, 0], rxm[b, i, 1] - xm[b, i, 1]
@@ -241,6 +248,8 @@ def _step(xm, xb, vm, vb, rxm, rxb, rvm, rvb, sm, sb, adj, edges, collided, inte
         gx, gy = hx / n - mx / n, hy / n - my / n
         env[5, b] = math.sqrt(gx * gx + gy * gy)
         env[6, b], env[7, b] = delivered, failure
+        delivered_out[b], failure_out[b] = delivered, failure
+        terminated[b] = delivered or failure > 0
         env[8, b], env[9, b], env[10, b], env[11, b] = top_f, top_g, top_u, hits
         env[12, b], env[13, b], env[14, b], env[15, b] = e0 / n, e1 / n, e2 / n, e3 / n
         env[16, b] = clip_sum / n

@@ -66,7 +66,7 @@ from .outcome import (
 from .path_kernel import advance_sigmas
 from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
-from .score_kernel import ACC_COUNTS, ACC_TERMS, accumulate, step_terms
+from .score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate, step_terms
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -83,6 +83,8 @@ __all__ = [
 ]
 
 _REFERENCE_FIELDS = tuple(f.name for f in fields(ReferenceState))
+_SYNC_MAX, _GAP_SUM, _TO_END, _CENTROID_GAP = (
+    ENV_TERMS.index(k) for k in ("sync_max", "gap_sum", "object_to_end", "centroid_gap"))
 
 
 def _steps(m: int, step: np.ndarray) -> np.ndarray:
@@ -241,6 +243,7 @@ class TransportTask:
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
+        self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
         rows = slice(None) if full or self._refs is None else index
         refs, following, tangent = self._references(rows)
         if isinstance(rows, slice):
@@ -270,7 +273,7 @@ class TransportTask:
         sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
         R = len(sigma)
         valid = self.obstacles.valid[rows]
-        step = T * v_s
+        step = self._nominal[rows]
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.shape[1] and valid.any():
             near = self._detect(rows, sigma, step, end, valid)
@@ -339,7 +342,7 @@ class TransportTask:
         """
         refs, T = self._refs, self.T
         self._sigma, self._rate = advance_sigmas(
-            self._sigma, self._sigma_end, T, T * self._v_s, self._gamma, self._w_pos,
+            self._sigma, self._sigma_end, T, self._nominal, self._gamma, self._w_pos,
             self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
             (self._tangent[:, 0], self._tangent[:, 1]))
@@ -350,28 +353,27 @@ class TransportTask:
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
         c = s.contacts
-        collided = c.base_obstacle | c.base_base | c.arm_obstacle
         t = step_terms(
             (s.ee_pos, s.base_pos, s.ee_vel, s.base_vel),
             (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel), refs.sigma_ee,
-            refs.sigma_base, self.adjacency, self._edges, collided, s.internal_force, actions,
+            refs.sigma_base, self.adjacency, self._edges,
+            (c.base_obstacle, c.base_base, c.arm_obstacle), s.internal_force, actions,
             clipped, self._weight_vector, self.grasp_force_limit, s.object_pose, s.grasp_intact,
             s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
             self.terminate_on_collision)
-        err, force, env = t["err"], t["force"], t["env"]
+        err, force, env, collided = t["err"], t["force"], t["env"], t["collided"]
         denom = self._denom
-        delivered, failure = env["delivered"] > 0, env["failure"].astype(np.int64)
         sat = t["saturation"]
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
-        shared = dict(sync_error=env["sync_max"], formation_error=env["gap_sum"] / denom,
-                      formation_scale=refs.scale, object_to_end=env["object_to_end"],
-                      object_centroid_gap=env["centroid_gap"])
-        accumulate(t["env_rows"], denom, self._u_max, np.ascontiguousarray(c.substeps, np.int64),
+        shared = dict(sync_error=env[_SYNC_MAX], formation_error=env[_GAP_SUM] / denom,
+                      formation_scale=refs.scale, object_to_end=env[_TO_END],
+                      object_centroid_gap=env[_CENTROID_GAP])
+        accumulate(env, denom, self._u_max, np.ascontiguousarray(c.substeps, np.int64),
                    self._acc_rows, self._count_rows)
-        return StepOutcome(t["rewards"], t["rows"], per_agent, shared, delivered | (failure > 0),
-                           delivered, failure)
+        return StepOutcome(t["rewards"], t["rows"], per_agent, shared, t["terminated"],
+                           t["delivered"], t["failure"])
 
     def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
         """Aggregates over env ``b``'s episode so far (RMS over steps and robots).
