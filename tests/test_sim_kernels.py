@@ -501,3 +501,23 @@ def test_padded_obstacles_set_many_equals_one_env_at_a_time():
     assert many.K == 4 and many.valid.sum() == 7 and before.shape == (6, 0, 2)
     with pytest.raises(ValueError, match="one tuple of obstacles per env index"):
         many.set_many((0, 1), fields[:1])
+
+
+def test_deferred_joint_velocities_are_computed_once_and_survive_pickling():
+    """The ideal backend's joint_vel is computed when first read: the same values whether read
+    before or after pickling (and copying), read-only, one array for every later read."""
+    import copy
+    import dataclasses
+    import pickle
+
+    w, rng = _world(B=4, seed=3)
+    st = w.step(rng.normal(0, 0.3, (4, 3, 2)), rng.normal(0, 0.3, (4, 3, 2)))
+    assert "joint_vel" not in vars(st)  # not computed yet
+    restored, copied = pickle.loads(pickle.dumps(st)), copy.deepcopy(st)
+    jv = st.joint_vel
+    assert jv.shape == (4, 3, 4) and not jv.flags.writeable and st.joint_vel is jv
+    for other in (restored, copied, dataclasses.replace(st, time=st.time)):
+        np.testing.assert_array_equal(other.joint_vel, jv)
+    np.testing.assert_array_equal(st.env(2).joint_vel, jv[2])
+    with pytest.raises(AttributeError, match="no attribute 'joint_velocity'"):
+        st.joint_velocity  # noqa: B018

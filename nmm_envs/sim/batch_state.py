@@ -24,8 +24,9 @@ def _freeze(obj) -> None:
     names = _FIELD_NAMES.get(type(obj))
     if names is None:
         names = _FIELD_NAMES[type(obj)] = tuple(f.name for f in fields(obj))
+    values = obj.__dict__
     for name in names:
-        v = object.__getattribute__(obj, name)
+        v = values.get(name)  # (a deferred field is not there yet)
         if isinstance(v, np.ndarray) and v.flags.writeable:
             v.flags.writeable = False
 
@@ -103,15 +104,27 @@ class BatchState:
     heading_dir: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        source = self.__dict__["joint_vel"]
+        if callable(source):  # computed on first read (__getattr__), kept aside until then
+            object.__setattr__(self, "_joint_vel_source", source)
+            object.__delattr__(self, "joint_vel")
         _freeze(self)
 
-    def __getattribute__(self, name):
-        value = object.__getattribute__(self, name)
-        if name == "joint_vel" and callable(value):  # computed on first read (ideal backend)
-            value = np.asarray(value())
-            value.setflags(write=False)
-            object.__setattr__(self, "joint_vel", value)
+    def __getattr__(self, name):
+        # only called for attributes that are not set: the deferred joint_vel (a plain
+        # attribute once computed, so the other fields' reads cost nothing extra)
+        source = self.__dict__.get("_joint_vel_source") if name == "joint_vel" else None
+        if source is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        value = np.asarray(source())
+        value.setflags(write=False)
+        object.__setattr__(self, "joint_vel", value)
+        object.__delattr__(self, "_joint_vel_source")
         return value
+
+    def __getstate__(self) -> dict:
+        self.joint_vel  # noqa: B018 - a deferred field is computed: pickles hold arrays only
+        return self.__dict__
 
     @property
     def num_envs(self) -> int:

@@ -87,6 +87,13 @@ _SYNC_MAX, _GAP_SUM, _TO_END, _CENTROID_GAP = (
     ENV_TERMS.index(k) for k in ("sync_max", "gap_sum", "object_to_end", "centroid_gap"))
 
 
+_ALL = slice(None)  # the rows of every env
+
+
+def _whole(a):
+    return a
+
+
 def _steps(m: int, step: np.ndarray) -> np.ndarray:
     """``j T v_s`` (R, m) for j = 0 .. m - 1 (``step`` (R,) = T v_s)."""
     return np.arange(m, dtype=float)[None, :] * step[:, None]
@@ -244,7 +251,7 @@ class TransportTask:
         self._count_rows[:, index] = 0
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
         self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
-        rows = slice(None) if full or self._refs is None else index
+        rows = _ALL if full or self._refs is None else index
         refs, following, tangent = self._references(rows)
         if isinstance(rows, slice):
             self._refs, self._next_count, self._tangent = refs, following, tangent
@@ -270,16 +277,17 @@ class TransportTask:
         """References now and H steps ahead, the transform's count at the next step and the
         current nodes' unit tangents (R, 2, n, 2), for ``rows``."""
         H, T = self.horizon, self.T
-        sigma, v_s, end = self._sigma[rows], self._v_s[rows], self._sigma_end[rows]
+        pick = _whole if rows is _ALL else (lambda a: a[rows])  # every env: no views
+        sigma, v_s, end = pick(self._sigma), pick(self._v_s), pick(self._sigma_end)
         R = len(sigma)
-        valid = self.obstacles.valid[rows]
-        step = self._nominal[rows]
+        valid = pick(self.obstacles.valid)
+        step = pick(self._nominal)
         near = np.zeros((R, H + 1), dtype=bool)
         if valid.shape[1] and valid.any():
             near = self._detect(rows, sigma, step, end, valid)
         scales, rates, following = formation_schedule(  # (R, H + 1), (R, H + 1), (R,)
-            self.count[rows], near, self._tr_L[rows], self._tr_a[rows], self._tr_b[rows], T)
-        ee_off, base_off, rate = self._ee_off[rows], self._base_off[rows], self._rate[rows]
+            pick(self.count), near, pick(self._tr_L), pick(self._tr_a), pick(self._tr_b), T)
+        ee_off, base_off, rate = pick(self._ee_off), pick(self._base_off), pick(self._rate)
         compiled = self.baselines.compiled(rows)
         if compiled is not None:
             # the preview's positions and velocities now, its other fields when first read
@@ -287,7 +295,8 @@ class TransportTask:
             tangent = np.empty((R, 2, self.n, 2))  # the current nodes' (cos phi, sin phi)
             sig, phi, nodes = served_references(*args, full=False, tangent_out=tangent)
             full = _FullPass(args)
-            ee, base = (ReferenceState(sig[:, k, 0], *nodes[:, :, k, 0], phi[:, k, 0])
+            ee, base = (ReferenceState(sig[:, k, 0], nodes[0, :, k, 0], nodes[1, :, k, 0],
+                                       nodes[2, :, k, 0], nodes[3, :, k, 0], phi[:, k, 0])
                         for k in (0, 1))
             deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
             ee_ahead, base_ahead = (
@@ -348,7 +357,7 @@ class TransportTask:
             (self._tangent[:, 0], self._tangent[:, 1]))
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
-        self._refs, self._next_count, self._tangent = self._references(slice(None))
+        self._refs, self._next_count, self._tangent = self._references(_ALL)
         return self._score(new, self._refs, actions, clipped)
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
