@@ -106,7 +106,11 @@ def test_one_checkpoint_acts_for_every_team_size(run, n):
     pol_b = LearnedPolicy(batch.scenario, batch.observation_layout, "flat", path=run)
     acts = pol_b.act_batch(bobs)
     assert acts.shape == (3, n, 4)
-    np.testing.assert_allclose(acts[1], pol_b.act_array(bobs[1]))
+    # float32 network: the BLAS kernels depend on the batch's row count, so the two forward
+    # passes agree to rounding only (1e-5 relative seen on an AMD EPYC machine); a wrong row
+    # or agent order would differ by the actions themselves (~1e-3 and more here)
+    np.testing.assert_allclose(acts[1], pol_b.act_array(bobs[1]), rtol=1e-4, atol=1e-7)
+    assert not np.allclose(acts[1], acts[1][::-1], rtol=1e-4, atol=1e-7)  # rows distinguishable
 
 
 def test_slotted_env_and_remapped_full_layout_act_the_same(run):

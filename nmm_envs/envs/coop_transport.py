@@ -297,12 +297,14 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         except KeyError:
             return None
         if self.action_format == "dict":
-            try:
-                acts = [x for act in acts for x in (act["task"], act["null"])
-                        if type(act) is dict and len(act) == 2]
-            except KeyError:
-                return None
-            shape = (2,)
+            parts = []
+            for act in acts:
+                if type(act) is not dict or len(act) != 2 or "task" not in act or (
+                    "null" not in act
+                ):
+                    return None
+                parts += (act["task"], act["null"])
+            acts, shape = parts, (2,)
         else:
             shape = (4,)
         if len(acts) != len(agents) * (4 // shape[0]) or not all(
