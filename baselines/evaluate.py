@@ -243,6 +243,14 @@ def _run_and_store(runner, jobs, suite: Suite, keys, cache_root, batched: bool) 
     return recs
 
 
+def _stamp(path: Path) -> int | None:
+    """The file's modification time, ns (None if it does not exist)."""
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return None
+
+
 def _check_cache_paths(cache: Cache, jobs, suite: Suite) -> None:
     """Fail before any episode runs if the cache cannot take the records of ``jobs``."""
     check_writable(cache.root, "cache folder")
@@ -361,12 +369,15 @@ def evaluate(
     keys = [_key(job, suite, env_fp) for job in jobs]
     records: dict[int, dict] = {}
     todo = []
+    seen: dict[int, int | None] = {}  # each record file's mtime when we looked (None: absent)
     for i, job in enumerate(jobs):
         reason = compat[job.policy.name, job.task.task_id]
         if reason is not None:
             records[i] = _record(job, suite, keys[i], _incompatible_result(), compatible=False)
             records[i]["incompatible_reason"] = reason
             continue
+        if cache is not None:
+            seen[i] = _stamp(cache.path(job, suite))
         hit = cache.load(job, suite, keys[i]) if cache is not None else None
         if hit is not None:
             records[i] = _unsealed(hit)
@@ -391,24 +402,30 @@ def evaluate(
         bar.update(1)
 
     try:
-        waiting, first = todo, True
+        waiting = todo
         while waiting:
             mine, others = [], []
             for i in waiting:
                 if cache is not None:
-                    # another run may have finished it meanwhile, or hold it now
-                    hit = None if first else cache.load(jobs[i], suite, keys[i])
-                    if hit is not None:
-                        records[i] = _unsealed(hit)
-                        bar.update(1)
-                        continue
-                    if not claims.try_claim(cache.path(jobs[i], suite)):
+                    path = cache.path(jobs[i], suite)
+                    if not claims.try_claim(path):  # another live run holds it now
                         others.append(i)
                         continue
+                    # ours now; a record written since we looked comes from a run that
+                    # finished it (records are written before claims are released)
+                    stamp = _stamp(path)
+                    if stamp is not None and stamp != seen[i]:
+                        seen[i] = stamp
+                        hit = cache.load(jobs[i], suite, keys[i])
+                        if hit is not None:
+                            claims.release(path)
+                            records[i] = _unsealed(hit)
+                            bar.update(1)
+                            continue
                 mine.append(i)
             items = _items(mine, jobs, keys, suite, cache_root, runner, batch_runner)
             execute(items, workers, ray_address, done)
-            waiting, first = others, False
+            waiting = others
             if waiting:
                 time.sleep(0.2)  # episodes claimed by a concurrent run: wait for its records
     finally:
