@@ -307,9 +307,8 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             acts, shape = parts, (2,)
         else:
             shape = (4,)
-        if len(acts) != len(agents) * (4 // shape[0]) or not all(
-            type(x) is np.ndarray and x.shape == shape and x.dtype.kind == "f" for x in acts
-        ):
+        if not all(type(x) is np.ndarray and x.shape == shape and x.dtype.kind == "f"
+                   for x in acts):
             return None
         out = np.concatenate(acts).astype(np.float64, copy=False).reshape(len(agents), 4)
         return out if all_finite(out) else None

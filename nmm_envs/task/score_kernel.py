@@ -113,9 +113,9 @@ def step_terms(own, ref, sigma_ee, sigma_base, adjacency, edges, contacts, inter
     B, n = sigma_ee.shape
     out = dict(sq=np.empty((4, B, n)), err=np.empty((4, B, n)), sync=np.empty((B, n)),
                force=np.empty((B, n)), saturation=np.empty((B, n)), rows=np.empty((7, B, n)),
-               rewards=np.empty((B, n)))
-    out.update(collided=np.empty((B, n), np.bool_), delivered=np.empty(B, np.bool_),
-               terminated=np.empty(B, np.bool_), failure=np.empty(B, np.int64))
+               rewards=np.empty((B, n)), collided=np.empty((B, n), np.bool_),
+               delivered=np.empty(B, np.bool_), terminated=np.empty(B, np.bool_),
+               failure=np.empty(B, np.int64))
     env = np.zeros((len(ENV_TERMS), B))  # the graph rows accumulate
     c_bo, c_bb, c_ao = contacts
     _step(*own, *ref, sigma_ee, sigma_base, adjacency, edges, c_bo, c_bb, c_ao, internal,

@@ -253,7 +253,7 @@ class TransportTask:
         self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
         rows = _ALL if full or self._refs is None else index
         refs, following, tangent = self._references(rows)
-        if isinstance(rows, slice):
+        if rows is _ALL:
             self._refs, self._next_count, self._tangent = refs, following, tangent
         else:
             self._refs = _splice(self._refs, rows, refs)
