@@ -339,10 +339,10 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
     for _ in range(20):
         env.step(rng.uniform(-1, 1, (4, 3, 4)))
     task = env.core.task
-    lazy, _, _ = task._references(slice(None))
+    lazy, *_ = task._references(slice(None))
     clone = pickle.loads(pickle.dumps(lazy))
     monkeypatch.setattr(task.baselines, "compiled", lambda rows=slice(None): None)
-    eager, _, _ = task._references(slice(None))
+    eager, *_ = task._references(slice(None))
     for name in ("ee_preview", "base_preview"):
         a, b, c = getattr(lazy, name), getattr(eager, name), getattr(clone, name)
         assert type(object.__getattribute__(a, "acc")) is Deferred  # nothing computed yet
@@ -384,3 +384,52 @@ def test_accumulate_adds_a_step_to_the_episode_sums():
     assert np.isnan(acc[ACC_TERMS.index("peak_force"), 2])
     np.testing.assert_array_equal(counts, before_counts + np.stack(
         [np.ones(B, int), e["colliding"] > 0, substeps]))
+
+
+def _assert_same(a, b, path="") -> None:
+    """Equal nested dicts/tuples of arrays and scalars (bitwise for floats, nan == nan)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), path
+        for k in a:
+            _assert_same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same(x, y, f"{path}[{i}]")
+    else:
+        np.testing.assert_array_equal(a, b, err_msg=path)
+
+
+@pytest.mark.filterwarnings("ignore:initial state adjusted")
+@pytest.mark.parametrize("family", ["example_a", "example_b", "procedural"])
+def test_one_call_task_step_equals_the_step_kernel_by_kernel(family):
+    """The task's step as one compiled call (``step_kernel.compiled_step``, the path of every
+    shipped scenario) gives exactly what its kernels give called one by one: observations,
+    rewards, episode ends, infos, references and episode sums, across auto-resets (envs
+    starting again while the others go on), with and without obstacle detections."""
+    import nmm_envs
+
+    envs = [nmm_envs.make_env(family, num_envs=4, max_cycles=40, init_noise=0.02)
+            for _ in range(2)]
+    task = envs[1].core.task
+    used = []
+    task._advance_compiled = lambda compiled, *a: used.append(1) or task._advance_by_kernel(*a)
+    first = [env.reset(seed=7) for env in envs]
+    _assert_same(*first)
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        a = rng.uniform(-1.3, 1.3, (4, envs[0].core.n, 4))
+        _assert_same(*(env.step(a) for env in envs))
+    assert len(used) == 100  # the second batch took the kernel-by-kernel path at every step
+    if family != "example_a":  # obstacles: the detections ran before the compiled call
+        assert envs[0].core.task.obstacles.valid.any()
+    ref0, ref1 = (env.core.task.references for env in envs)
+    for part in ("ee", "base", "ee_preview", "base_preview"):
+        for f in ("sigma", "pos", "vel", "acc", "dpos_dsigma", "phi"):
+            np.testing.assert_array_equal(getattr(getattr(ref0, part), f),
+                                          getattr(getattr(ref1, part), f), err_msg=part + f)
+    t0, t1 = (env.core.task for env in envs)
+    np.testing.assert_array_equal(t0._acc_rows, t1._acc_rows)
+    np.testing.assert_array_equal(t0._count_rows, t1._count_rows)
+    for env in envs:
+        env.close()

@@ -11,7 +11,7 @@ from pettingzoo import ParallelEnv
 
 from ..sim.config import all_finite
 from ..task.library import SCENARIOS, resolve_scenario
-from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, with_scale_matrix
+from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, SHARED_METRICS, with_scale_matrix
 from .backends import BACKENDS
 from .core import TransportCore
 from .options import (
@@ -26,6 +26,9 @@ from .options import (
 __all__ = ["CoopTransportEnv", "SCENARIOS", "resolve_scenario"]
 
 _INFO_PER_AGENT = tuple(k for k in PER_AGENT_METRICS if k != "saturation")
+_INFO_SHARED = tuple(k for k in SHARED_METRICS if k != "object_centroid_gap")
+_INFO_KEYS = ("reward_terms", "clipped", *_INFO_PER_AGENT, *_INFO_SHARED, "delivered", "failure")
+"""An agent's step info, in order (``episode_summary`` added at the episode's end)."""
 
 
 class CoopTransportEnv(ParallelEnv, EzPickle):
@@ -323,26 +326,21 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         outcome, truncated, clipped = self.core.step(raw[None])
         self._obs = self.core.observe()[0]
         terminated, truncated = bool(outcome.terminated[0]), bool(truncated[0])
+        agents = self.agents
         obs = self._obs_dict()
-        rewards = {a: float(r) for a, r in zip(self.agents, outcome.rewards[0].tolist(),
-                                                strict=True)}
-        terms = {a: terminated for a in self.agents}
-        truncs = {a: truncated for a in self.agents}
+        rewards = dict(zip(agents, outcome.rewards[0].tolist(), strict=True))
+        terms, truncs = dict.fromkeys(agents, terminated), dict.fromkeys(agents, truncated)
         failure = int(outcome.failure[0])
         delivered = bool(outcome.delivered[0])
-        shared = {k: float(v[0]) for k, v in outcome.shared.items() if k != "object_centroid_gap"}
-        shared.update(delivered=delivered, failure=failure)
-        per_agent = zip(*(outcome.per_agent[key][0].tolist() for key in _INFO_PER_AGENT),
-                        strict=True)
+        sh = outcome.shared
+        shared = (*(float(sh[k][0]) for k in _INFO_SHARED), delivered, failure)
+        pa = outcome.per_agent
+        per_agent = zip(*(pa[key][0].tolist() for key in _INFO_PER_AGENT), strict=True)
         term_rows = outcome.reward_terms[:, 0].T.tolist()  # (n, terms)
-        infos = {}
-        for a, terms_i, clipped_i, values in zip(self.agents, term_rows, clipped[0].tolist(),
-                                                 per_agent, strict=True):
-            info = {"reward_terms": dict(zip(REWARD_TERMS, terms_i, strict=True)),
-                    "clipped": clipped_i}
-            info.update(zip(_INFO_PER_AGENT, values, strict=True))
-            info.update(shared)
-            infos[a] = info
+        infos = {a: dict(zip(_INFO_KEYS, (dict(zip(REWARD_TERMS, terms_i, strict=True)),
+                                          clipped_i, *values, *shared), strict=True))
+                 for a, terms_i, clipped_i, values in zip(agents, term_rows, clipped[0].tolist(),
+                                                          per_agent, strict=True)}
         if terminated or truncated:
             summary = self.core.task.episode_summary(0, delivered, failure)
             for a in self.agents:

@@ -215,9 +215,15 @@ class TransportCore:
 
     def observe(self) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state."""
-        time_left = _time_left(self.cycles, float(self.task.T), self._duration)
-        self.obs = self.layout.build(self.state, self.task.references, self.task.obstacles,
-                                     self.task.adjacency, time_left)
+        task = self.task
+        time_left = _time_left(self.cycles, float(task.T), self._duration)
+        served = task.served()  # after a compiled step: the references' arrays, unbuilt
+        if served is None:
+            self.obs = self.layout.build(self.state, task.references, task.obstacles,
+                                         task.adjacency, time_left)
+        else:
+            self.obs = self.layout.build_served(self.state, served, task.obstacles,
+                                                task.adjacency, time_left)
         return self.obs
 
     def step(self, raw: np.ndarray):

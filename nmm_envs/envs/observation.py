@@ -148,6 +148,26 @@ class ObservationLayout:
         adjacency : ndarray (B, n, n) of bool
         time_left : ndarray (B,)
         """
+        out, own, nb, tail = self._inputs(s, adjacency)
+        e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
+        _fill(out, self._starts, *own, _f64(e.pos), _f64(e.vel), _f64(e.acc), _f64(ep.pos),
+              _f64(ep.vel), _f64(b.pos), _f64(b.vel), _f64(b.acc), _f64(bp.pos), _f64(bp.vel),
+              _f64(refs.sigma_ee), _f64(refs.sigma_base), _f64(refs.scale), _f64(time_left),
+              *nb, *tail)
+        return self._obstacles(out, s, obstacles)
+
+    def build_served(self, s: BatchState, served: tuple, obstacles: PaddedObstacles,
+                     adjacency: np.ndarray, time_left: np.ndarray) -> np.ndarray:
+        """:meth:`build` from the task's served pass ``(nodes, sigma, scales)``
+        (:meth:`~nmm_envs.task.transport.TransportTask.served`) instead of its
+        :class:`References`: the same observations, without building the references."""
+        out, own, nb, tail = self._inputs(s, adjacency)
+        nodes, sigma, scales = served
+        _fill_served(out, self._starts, *own, nodes, sigma, scales, _f64(time_left), *nb, *tail)
+        return self._obstacles(out, s, obstacles)
+
+    def _inputs(self, s: BatchState, adjacency: np.ndarray):
+        """The output array and the state's and the neighbour slots' arguments of ``_fill``."""
         B, n = s.ee_pos.shape[:2]
         out = np.empty((B, n, self.size), dtype=np.float32)  # values are rounded once, here
         if n > 1 and self.neighbour_rows and self.neighbour_slots is None:
@@ -159,23 +179,21 @@ class ObservationLayout:
         else:
             by_graph = False
             idx, mask = np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0))
-        def f64(a, dtype=np.float64):  # strided views pass as they are (no copies)
-            return np.asarray(a, dtype=dtype)
-
-        e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
         hd = s.heading_dir  # cos, sin of the headings where the world keeps them
-        _fill(out, self._starts, f64(s.ee_pos), f64(s.ee_vel), f64(s.base_pos), f64(s.base_vel),
-              f64(s.heading), _NO_DIRECTION if hd is None else f64(hd), hd is not None,
-              f64(s.arm_angles), f64(e.pos), f64(e.vel), f64(e.acc), f64(ep.pos),
-              f64(ep.vel), f64(b.pos), f64(b.vel), f64(b.acc), f64(bp.pos), f64(bp.vel),
-              f64(refs.sigma_ee), f64(refs.sigma_base), f64(refs.scale),
-              f64(time_left), f64(idx, dtype=np.int64), np.asarray(mask), by_graph,
-              f64(s.object_pose), f64(s.object_vel), f64(s.internal_force),
-              f64(s.grasp_force), f64(s.grasp_intact, dtype=np.bool_))
+        own = (_f64(s.ee_pos), _f64(s.ee_vel), _f64(s.base_pos), _f64(s.base_vel),
+               _f64(s.heading), _NO_DIRECTION if hd is None else _f64(hd), hd is not None,
+               _f64(s.arm_angles))
+        nb = (_f64(idx, dtype=np.int64), np.asarray(mask), by_graph)
+        tail = (_f64(s.object_pose), _f64(s.object_vel), _f64(s.internal_force),
+                _f64(s.grasp_force), _f64(s.grasp_intact, dtype=np.bool_))
+        return out, own, nb, tail
+
+    def _obstacles(self, out: np.ndarray, s: BatchState, obstacles: PaddedObstacles):
+        """``out`` with the obstacle slots filled (they start empty)."""
         if self.K and obstacles.K and obstacles.valid.any():
-            _obstacle_slots(out, self.slices["obstacles"].start, self.K, f64(s.base_pos),
-                            f64(obstacles.centre), f64(obstacles.half), f64(obstacles.yaw),
-                            f64(obstacles.valid, dtype=np.bool_))
+            _obstacle_slots(out, self.slices["obstacles"].start, self.K, _f64(s.base_pos),
+                            _f64(obstacles.centre), _f64(obstacles.half), _f64(obstacles.yaw),
+                            _f64(obstacles.valid, dtype=np.bool_))
         return out
 
     def _neighbours(self, s: BatchState, adjacency: np.ndarray):
@@ -197,6 +215,10 @@ class ObservationLayout:
 
 
 _NO_DIRECTION = np.zeros((1, 1, 2))
+
+
+def _f64(a, dtype=np.float64):  # strided views pass as they are (no copies)
+    return np.asarray(a, dtype=dtype)
 
 
 @numba.njit(nogil=True)
@@ -315,3 +337,16 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
             g = grasp_force[e, i]
             out[e, i, o_gr + 2] = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
             out[e, i, o_gr + 3] = 1.0 if intact[e] else 0.0
+
+
+@numba.njit(nogil=True)
+def _fill_served(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
+                 nodes, sigma, scales, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel,
+                 internal, grasp_force, intact):  # pragma: no cover - compiled
+    """:func:`_fill` with the references read from a served pass: ``nodes`` (4, B, 2, H + 1,
+    n, 2), ``sigma`` (B, 2, n) and ``scales`` (B, H + 1) (the current scale is column 0)."""
+    _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
+          nodes[0, :, 0, 0], nodes[1, :, 0, 0], nodes[2, :, 0, 0], nodes[0, :, 0, 1:],
+          nodes[1, :, 0, 1:], nodes[0, :, 1, 0], nodes[1, :, 1, 0], nodes[2, :, 1, 0],
+          nodes[0, :, 1, 1:], nodes[1, :, 1, 1:], sigma[:, 0], sigma[:, 1], scales[:, 0],
+          time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force, intact)

@@ -46,6 +46,7 @@ import numpy as np
 from ..sim.batch_state import BatchState
 from ..sim.ideal_contacts import PaddedObstacles
 from .baseline_batch import BaselineBatch
+from .baseline_kernel import kernel_args
 from .geometry import formation_detections
 from .node_kernel import preview_nodes
 from .outcome import (
@@ -67,6 +68,7 @@ from .path_kernel import advance_sigmas
 from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
 from .score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate, step_terms
+from .step_kernel import compiled_step
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -115,6 +117,20 @@ class _FullPass:
         if self.result is None:
             self.result, self.args = served_references(*self.args), None
         return self.result
+
+
+def _served_refs(args: tuple, sig, phi, nodes, scales, sigma) -> References:
+    """The :class:`References` of a served pass with ``full=False`` (its inputs ``args``; the
+    preview's other fields from the full pass when first read)."""
+    full = _FullPass(args)
+    ee, base = (ReferenceState(sig[:, k, 0], nodes[0, :, k, 0], nodes[1, :, k, 0],
+                               nodes[2, :, k, 0], nodes[3, :, k, 0], phi[:, k, 0])
+                for k in (0, 1))
+    deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
+    ee_ahead, base_ahead = (PreviewState(d, nodes[0, :, k, 1:], nodes[1, :, k, 1:], d, d, d)
+                            for k, d in enumerate(deferred))
+    return References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
+                      sigma[:, 1].copy())
 
 
 class TransportTask:
@@ -180,7 +196,10 @@ class TransportTask:
         self.adjacency = np.zeros((B, n, n), dtype=bool)
         self._edges = self.adjacency.copy()
         self._n_edges = z.copy()
-        self._refs = None
+        self._no_near = np.zeros((B, self.horizon + 1), dtype=bool)
+        # the references: built from the served pass when first read (``_pending``) or kept
+        self._refs = self._pending = None
+        self._nodes = None  # the served pass's nodes, where the baselines are compiled
         self.reset_envs(np.arange(B), scenarios)
 
     # ------------------------------------------------------------------------------------
@@ -251,19 +270,38 @@ class TransportTask:
         self._count_rows[:, index] = 0
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
         self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
-        rows = _ALL if full or self._refs is None else index
-        refs, following, tangent = self._references(rows)
+        rows = _ALL if full or (self._refs is None and self._pending is None) else index
+        refs, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
             self._refs, self._next_count, self._tangent = refs, following, tangent
+            self._nodes = nodes
         else:
-            self._refs = _splice(self._refs, rows, refs)
+            self._refs = _splice(self.references, rows, refs)
             self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
             self._next_count[rows], self._tangent[rows] = following, tangent
+            if nodes is None or self._nodes is None:
+                self._nodes = None
+            else:
+                self._nodes = self._nodes.copy()
+                self._nodes[:, rows] = nodes
+        self._pending = None
         return self._refs
 
     @property
     def references(self) -> References:
+        if self._refs is None:
+            self._refs, self._pending = _served_refs(*self._pending), None
         return self._refs
+
+    def served(self):
+        """``(nodes, sigma, scales)`` of the current references while :attr:`references` is
+        still to be built from them (after a compiled step), else None: nodes (4, B, 2, H + 1,
+        n, 2) of both structures (the preview rows' positions and velocities only), sigma
+        (B, 2, n), scales (B, H + 1) (the current formation scale is column 0)."""
+        if self._pending is None:
+            return None
+        _, _, _, nodes, scales, sigma = self._pending
+        return nodes, sigma, scales
 
     @property
     def sigma_ee(self) -> np.ndarray:
@@ -274,8 +312,9 @@ class TransportTask:
         return self._sigma[:, 1]
 
     def _references(self, rows):
-        """References now and H steps ahead, the transform's count at the next step and the
-        current nodes' unit tangents (R, 2, n, 2), for ``rows``."""
+        """References now and H steps ahead, the transform's count at the next step, the
+        current nodes' unit tangents (R, 2, n, 2) and, where the baselines are compiled, the
+        served pass's nodes (else None), for ``rows``."""
         H, T = self.horizon, self.T
         pick = _whole if rows is _ALL else (lambda a: a[rows])  # every env: no views
         sigma, v_s, end = pick(self._sigma), pick(self._v_s), pick(self._sigma_end)
@@ -294,17 +333,7 @@ class TransportTask:
             args = (*compiled, sigma, step, end, rate, v_s, ee_off, base_off, scales, rates)
             tangent = np.empty((R, 2, self.n, 2))  # the current nodes' (cos phi, sin phi)
             sig, phi, nodes = served_references(*args, full=False, tangent_out=tangent)
-            full = _FullPass(args)
-            ee, base = (ReferenceState(sig[:, k, 0], nodes[0, :, k, 0], nodes[1, :, k, 0],
-                                       nodes[2, :, k, 0], nodes[3, :, k, 0], phi[:, k, 0])
-                        for k in (0, 1))
-            deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
-            ee_ahead, base_ahead = (
-                PreviewState(d, nodes[0, :, k, 1:], nodes[1, :, k, 1:], d, d, d)
-                for k, d in enumerate(deferred))
-            refs = References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
-                              sigma[:, 1].copy())
-            return refs, following, tangent
+            return _served_refs(args, sig, phi, nodes, scales, sigma), following, tangent, nodes
         sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                          end[:, None, None, None])  # (R, 2, H + 1, n)
         b = self.baselines.evaluate(sig, rows)
@@ -316,7 +345,7 @@ class TransportTask:
                           _ref_rows(base, ahead), scales[:, 0], sigma[:, 0].copy(),
                           sigma[:, 1].copy())
         tangent = np.stack([np.cos(phi[:, :, 0]), np.sin(phi[:, :, 0])], axis=-1)
-        return refs, following, tangent
+        return refs, following, tangent, None
 
     def _detect(self, rows, sigma, step, end, valid) -> np.ndarray:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
@@ -349,7 +378,14 @@ class TransportTask:
         clipped : ndarray (B, n)
             Number of action components that had to be clipped.
         """
-        refs, T = self._refs, self.T
+        compiled = None if self._nodes is None else self.baselines.compiled()
+        if compiled is not None:
+            return self._advance_compiled(compiled, prev, new, actions, clipped)
+        return self._advance_by_kernel(prev, new, actions, clipped)
+
+    def _advance_by_kernel(self, prev, new, actions, clipped) -> StepOutcome:
+        """:meth:`advance` one kernel at a time (the path of baselines that are not data)."""
+        refs, T = self.references, self.T
         self._sigma, self._rate = advance_sigmas(
             self._sigma, self._sigma_end, T, self._nominal, self._gamma, self._w_pos,
             self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
@@ -357,8 +393,50 @@ class TransportTask:
             (self._tangent[:, 0], self._tangent[:, 1]))
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
-        self._refs, self._next_count, self._tangent = self._references(_ALL)
+        self._refs, self._next_count, self._tangent, self._nodes = self._references(_ALL)
+        self._pending = None
         return self._score(new, self._refs, actions, clipped)
+
+    def _advance_compiled(self, compiled, prev, new, actions, clipped) -> StepOutcome:
+        """:meth:`advance` in one compiled call (:func:`~.step_kernel.compiled_step`): the same
+        steps, the references built when first read."""
+        kind, which, params = compiled
+        T, nodes_k, end = self.T, self._nodes, self._sigma_end
+        valid = self.obstacles.valid
+        detect = bool(valid.shape[1] and valid.any())
+        if detect:  # the detections need the new sigmas first
+            sigma, rate = advance_sigmas(
+                self._sigma, end, T, self._nominal, self._gamma, self._w_pos, self._w_vel,
+                (nodes_k[0, :, 0, 0], nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0],
+                 nodes_k[1, :, 1, 0]), (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
+                (self._tangent[:, 0], self._tangent[:, 1]))
+            near = self._detect(_ALL, sigma, self._nominal, end, valid)
+        else:
+            B, n = self.num_envs, self.n
+            sigma, rate, near = np.empty((B, 2, n)), np.empty((B, 2, n)), self._no_near
+        c = new.contacts
+        served, score = compiled_step(
+            kind, not detect, self._sigma, nodes_k, self._tangent,
+            (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
+            (end, T, self._nominal, self._gamma, self._w_pos, self._w_vel), self._next_count,
+            near, (self._tr_L, self._tr_a, self._tr_b), kernel_args(kind, params), which,
+            self._v_s, self._ee_off, self._base_off,
+            (new.ee_pos, new.base_pos, new.ee_vel, new.base_vel),
+            (c.base_obstacle, c.base_base, c.arm_obstacle), new.internal_force, actions,
+            clipped, self._weight_vector, self.grasp_force_limit, new.object_pose,
+            new.grasp_intact, new.peak_grasp_force, self._end, self._tol,
+            self.terminate_on_collision, self.adjacency, self._edges, self._denom, self._u_max,
+            np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows, sigma,
+            rate)
+        self.count = self._next_count  # up after a detection now, else down (eq. 26)
+        self.steps = self.steps + 1
+        sig, phi, nodes, tangent, scales, srates, following = served
+        self._sigma, self._rate = sigma, rate
+        self._next_count, self._tangent, self._nodes = following, tangent, nodes
+        args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
+                self._base_off, scales, srates)
+        self._refs, self._pending = None, (args, sig, phi, nodes, scales, sigma)
+        return self._outcome(*score, scales[:, 0])
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
         c = s.contacts
@@ -370,19 +448,23 @@ class TransportTask:
             clipped, self._weight_vector, self.grasp_force_limit, s.object_pose, s.grasp_intact,
             s.peak_grasp_force, self._ee_off, self._end, self._tol, self._sigma_end,
             self.terminate_on_collision)
-        err, force, env, collided = t["err"], t["force"], t["env"], t["collided"]
-        denom = self._denom
-        sat = t["saturation"]
+        accumulate(t["env"], self._denom, self._u_max,
+                   np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows)
+        return self._outcome(t["err"], t["force"], t["saturation"], t["rows"], t["rewards"],
+                             t["env"], t["collided"], t["delivered"], t["terminated"],
+                             t["failure"], refs.scale)
+
+    def _outcome(self, err, force, sat, rows, rewards, env, collided, delivered, terminated,
+                 failure, scale) -> StepOutcome:
+        """The :class:`StepOutcome` of the score terms (as :func:`~.score_kernel.step_terms`
+        names them) and the current formation scale (B,)."""
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
-        shared = dict(sync_error=env[_SYNC_MAX], formation_error=env[_GAP_SUM] / denom,
-                      formation_scale=refs.scale, object_to_end=env[_TO_END],
+        shared = dict(sync_error=env[_SYNC_MAX], formation_error=env[_GAP_SUM] / self._denom,
+                      formation_scale=scale, object_to_end=env[_TO_END],
                       object_centroid_gap=env[_CENTROID_GAP])
-        accumulate(env, denom, self._u_max, np.ascontiguousarray(c.substeps, np.int64),
-                   self._acc_rows, self._count_rows)
-        return StepOutcome(t["rewards"], t["rows"], per_agent, shared, t["terminated"],
-                           t["delivered"], t["failure"])
+        return StepOutcome(rewards, rows, per_agent, shared, terminated, delivered, failure)
 
     def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
         """Aggregates over env ``b``'s episode so far (RMS over steps and robots).

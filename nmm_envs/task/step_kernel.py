@@ -1,0 +1,131 @@
+"""The task's control step of a batch as one compiled call (numba), for baselines that are data.
+
+:func:`compiled_step` runs, for every env at once and without leaving compiled code, the steps
+that :meth:`~.transport.TransportTask.advance` documents: eq. 27's update of both structures'
+path parameters (:mod:`.path_kernel`), eq. 26's formation schedule and the served references
+of the new step (:mod:`.reference_kernel`), the step's score terms and the episode
+accumulators (:mod:`.score_kernel`). It composes those modules' kernels (the formulas' one
+home each); what it adds is only the calling: one dispatch instead of five Python-level calls
+and the objects between them, which at B = 1 cost several times the arithmetic.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .baseline_kernel import POLYLINE, SINE
+from .path_kernel import _advance
+from .reference_kernel import _SERVED, _schedule
+from .score_kernel import ENV_TERMS, _accumulate, _step
+
+__all__ = ["compiled_step"]
+
+
+def _kernel_for(kind: int):
+    """The step compiled for one baseline kind (a constant inside it, as in the served pass)."""
+    served = _SERVED[kind]
+
+    @numba.njit(nogil=True, error_model="numpy")
+    def kernel(advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
+               baseline, which, v_s, ee_off, base_off, own, contacts, internal, actions,
+               clipped, weights, flimit, pose, intact, peak_grasp, end_xy, tol, term_col, adj,
+               edges, denom, u_max, substeps, acc, counts, sigma, rate, served_out, score_out
+               ):  # pragma: no cover - compiled
+        end, T, nominal, gamma, w_pos, w_vel = path
+        if advance_here:  # else ``sigma`` and ``rate`` hold the update already
+            _advance(sigma_k, end, T, nominal, gamma, w_pos, w_vel, nodes_k[0, :, 0, 0],
+                     nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0], nodes_k[1, :, 1, 0], prev[0],
+                     prev[1], prev[2], prev[3], tangent_k[:, 0], tangent_k[:, 1], sigma, rate)
+        sig, phi, nodes, tangent, scales, srates, following = served_out
+        L, a, b = formation
+        _schedule(count, near, L, a, b, T, scales, srates, following)
+        sine, s0, p0, v0, cs, w, dv, theta = baseline
+        bad = served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, nominal, end, rate, v_s,
+                     ee_off, base_off, scales, srates, False, sig, phi, nodes, tangent)
+        if bad:
+            return bad
+        B, n = sigma.shape[0], sigma.shape[2]
+        sync, sq = np.empty((B, n)), np.empty((4, B, n))
+        err, force, sat, rows, rewards, env, collided, delivered, terminated, failure = score_out
+        _step(own[0], own[1], own[2], own[3], nodes[0, :, 0, 0], nodes[0, :, 1, 0],
+              nodes[1, :, 0, 0], nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges,
+              contacts[0], contacts[1], contacts[2], internal, actions, clipped, weights, flimit,
+              pose, intact, peak_grasp, ee_off, end_xy, tol, end, term_col, sync, sq, err,
+              force, sat, rows, rewards, env, collided, delivered, terminated, failure)
+        _accumulate(env, denom, u_max, substeps, acc, counts)
+        return 0
+
+    return kernel
+
+
+_KERNELS = {k: _kernel_for(k) for k in (SINE, POLYLINE)}
+
+
+def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, prev, path,
+                  count, near, formation, baseline, which, v_s, ee_off, base_off, own, contacts,
+                  internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, end_xy,
+                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, sigma, rate):
+    """One control step of B envs (n robots, H preview steps, M = H + 1).
+
+    Parameters
+    ----------
+    kind : int
+        The baselines' kind (:data:`~.baseline_kernel.SINE` or ``POLYLINE``).
+    advance_here : bool
+        Update ``sigma`` and ``rate`` (outputs, (B, 2, n)) from ``sigma_k`` here; False: the
+        caller did (it needed the new sigmas for the obstacle detection ``near``).
+    sigma_k : ndarray (B, 2, n)
+        Path parameters at step k.
+    nodes_k, tangent_k : ndarray (4, B, 2, M, n, 2), (B, 2, n, 2)
+        The served pass of step k (:func:`~.reference_kernel.served_references`) and its
+        current nodes' unit tangents.
+    prev, own : tuple of 4 ndarrays (B, n, 2)
+        EE position, base position, EE velocity and base velocity at steps k and k + 1.
+    path : tuple
+        ``(sigma_end (B,), T, T v_s (B,), gamma, w_pos, w_vel (B,))``.
+    count : ndarray (B,) of int
+        The transform's count at step k + 1; ``near`` (B, M) bool its detections.
+    formation : tuple of 3 ndarrays (B,)
+        The transform's L, a and b.
+    baseline, which : tuple, ndarray (B,) of int
+        :func:`~.baseline_kernel.kernel_args` and each env's parameter set.
+    v_s, ee_off, base_off
+        As :func:`~.reference_kernel.served_references`.
+    own ... substeps
+        The state at step k + 1 and the rest of :func:`~.score_kernel.step_terms`' inputs
+        (``end_xy`` is its ``end``, ``flimit`` its ``force_limit``), then
+        :func:`~.score_kernel.accumulate`'s ``denom``, ``u_max``, ``substeps``; ``acc`` and
+        ``counts`` are updated in place.
+
+    Returns
+    -------
+    served : tuple
+        ``(sig, phi, nodes, tangent, scales, scale_rates, following)`` of step k + 1: the served
+        pass with ``full=False`` (:func:`~.reference_kernel.served_references`) and the
+        schedule (:func:`~.reference_kernel.formation_schedule`).
+    score : tuple
+        ``(err, force, saturation, rows, rewards, env, collided, delivered, terminated,
+        failure)`` as :func:`~.score_kernel.step_terms` names them.
+
+    Raises
+    ------
+    ValueError
+        If a baseline's velocity vanishes at a served sigma.
+    """
+    B, _, n = sigma_k.shape
+    M = near.shape[1]
+    served_out = (np.empty((B, 2, M, n)), np.empty((B, 2, M, n)), np.empty((4, B, 2, M, n, 2)),
+                  np.empty((B, 2, n, 2)), np.empty((B, M)), np.empty((B, M)),
+                  np.empty(B, dtype=np.int64))
+    score_out = (np.empty((4, B, n)), np.empty((B, n)), np.empty((B, n)), np.empty((7, B, n)),
+                 np.empty((B, n)), np.zeros((len(ENV_TERMS), B)), np.empty((B, n), np.bool_),
+                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64))
+    bad = _KERNELS[kind](advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near,
+                         formation, baseline, which, v_s, ee_off, base_off, own, contacts,
+                         internal, actions, clipped, weights, flimit, pose, intact, peak_grasp,
+                         end_xy, tol, term_col, adj, edges, denom, u_max, substeps, acc, counts,
+                         sigma, rate, served_out, score_out)
+    if bad:
+        raise ValueError("baseline velocity vanishes: tangent angle undefined")
+    return served_out, score_out
