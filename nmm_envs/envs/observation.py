@@ -163,7 +163,7 @@ class ObservationLayout:
         :class:`References`: the same observations, without building the references."""
         out, own, nb, tail = self._inputs(s, adjacency)
         nodes, sigma, scales = served
-        _fill_served(out, self._starts, *own, nodes, sigma, scales, _f64(time_left), *nb, *tail)
+        _fill_served(out, self._starts, *own, nodes, sigma, scales, time_left, *nb, *tail)
         return self._obstacles(out, s, obstacles)
 
     def _inputs(self, s: BatchState, adjacency: np.ndarray):
@@ -180,12 +180,11 @@ class ObservationLayout:
             by_graph = False
             idx, mask = np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0))
         hd = s.heading_dir  # cos, sin of the headings where the world keeps them
-        own = (_f64(s.ee_pos), _f64(s.ee_vel), _f64(s.base_pos), _f64(s.base_vel),
-               _f64(s.heading), _NO_DIRECTION if hd is None else _f64(hd), hd is not None,
-               _f64(s.arm_angles))
+        # a BatchState's fields are arrays (the kernel takes any real dtype and strides)
+        own = (s.ee_pos, s.ee_vel, s.base_pos, s.base_vel, s.heading,
+               _NO_DIRECTION if hd is None else hd, hd is not None, s.arm_angles)
         nb = (_f64(idx, dtype=np.int64), np.asarray(mask), by_graph)
-        tail = (_f64(s.object_pose), _f64(s.object_vel), _f64(s.internal_force),
-                _f64(s.grasp_force), _f64(s.grasp_intact, dtype=np.bool_))
+        tail = (s.object_pose, s.object_vel, s.internal_force, s.grasp_force, s.grasp_intact)
         return out, own, nb, tail
 
     def _obstacles(self, out: np.ndarray, s: BatchState, obstacles: PaddedObstacles):
