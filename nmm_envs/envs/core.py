@@ -52,10 +52,15 @@ def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no 
 
 @numba.njit(nogil=True)
 def _tick(cycles, max_cycles, terminated):  # pragma: no cover - compiled
-    """The cycle counts after a step (B,) and the envs truncated there (B,): the count reached
-    the env's ``max_cycles`` and the env did not terminate."""
+    """The cycle counts after a step (B,), the envs truncated there (B,) -- the count reached
+    the env's ``max_cycles`` and the env did not terminate -- and whether any env ended."""
     new = cycles + 1
-    return new, (new >= max_cycles) & ~terminated
+    truncated = np.empty(cycles.shape[0], dtype=np.bool_)
+    ended = False
+    for b in range(cycles.shape[0]):
+        truncated[b] = new[b] >= max_cycles[b] and not terminated[b]
+        ended = ended or truncated[b] or terminated[b]
+    return new, truncated, ended
 
 
 @numba.njit(nogil=True)
@@ -135,6 +140,7 @@ class TransportCore:
         self._u_max = np.full(B, first.u_max)
         self.state = None
         self.obs = None
+        self.any_ended = False  # whether an env terminated or was truncated at the last step
         # a fixed scenario's world config and start state, built once for every reset
         fixed = config.scenario
         self._fixed_config = None if fixed is None else fixed.world_config()
@@ -236,7 +242,8 @@ class TransportCore:
         prev = self.state
         self.state = self.world.step(u_task, u_null)
         outcome = self.task.advance(prev, self.state, applied, clipped)
-        self.cycles, truncated = _tick(self.cycles, self._max_cycles, outcome.terminated)
+        self.cycles, truncated, self.any_ended = _tick(self.cycles, self._max_cycles,
+                                                       outcome.terminated)
         return outcome, truncated, clipped
 
     def close(self) -> None:

@@ -163,8 +163,8 @@ class BatchTransportEnv:
         infos["reward_terms"] = dict(zip(REWARD_TERMS, outcome.reward_terms, strict=True))
         infos["clipped"] = clipped
         infos["delivered"], infos["failure"] = outcome.delivered, outcome.failure
-        done = terminated | truncated
-        if done.any():
+        if core.any_ended:
+            done = terminated | truncated
             index = np.nonzero(done)[0]
             infos["final_obs"], infos["_final_obs"] = obs, done
             rows = [core.task.episode_summary(int(b), bool(outcome.delivered[b]),

@@ -21,6 +21,8 @@ from .score_kernel import ENV_TERMS, _accumulate, _step
 
 __all__ = ["compiled_step"]
 
+_GAP_SUM = ENV_TERMS.index("gap_sum")
+
 
 def _kernel_for(kind: int):
     """The step compiled for one baseline kind (a constant inside it, as in the served pass)."""
@@ -30,8 +32,8 @@ def _kernel_for(kind: int):
     def kernel(advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
                baseline, which, v_s, ee_off, base_off, own, contacts, internal, actions,
                clipped, weights, flimit, pose, intact, peak_grasp, end_xy, tol, term_col, adj,
-               edges, denom, u_max, substeps, acc, counts, sigma, rate, served_out, score_out
-               ):  # pragma: no cover - compiled
+               edges, denom, u_max, substeps, acc, counts, steps_k, sigma, rate, steps,
+               served_out, score_out):  # pragma: no cover - compiled
         end, T, nominal, gamma, w_pos, w_vel = path
         if advance_here:  # else ``sigma`` and ``rate`` hold the update already
             _advance(sigma_k, end, T, nominal, gamma, w_pos, w_vel, nodes_k[0, :, 0, 0],
@@ -47,13 +49,17 @@ def _kernel_for(kind: int):
             return bad
         B, n = sigma.shape[0], sigma.shape[2]
         sync, sq = np.empty((B, n)), np.empty((4, B, n))
-        err, force, sat, rows, rewards, env, collided, delivered, terminated, failure = score_out
+        (err, force, sat, rows, rewards, env, collided, delivered, terminated, failure,
+         formation_error) = score_out
         _step(own[0], own[1], own[2], own[3], nodes[0, :, 0, 0], nodes[0, :, 1, 0],
               nodes[1, :, 0, 0], nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges,
               contacts[0], contacts[1], contacts[2], internal, actions, clipped, weights, flimit,
               pose, intact, peak_grasp, ee_off, end_xy, tol, end, term_col, sync, sq, err,
               force, sat, rows, rewards, env, collided, delivered, terminated, failure)
         _accumulate(env, denom, u_max, substeps, acc, counts)
+        for e in range(B):
+            formation_error[e] = env[_GAP_SUM, e] / denom[e]
+            steps[e] = steps_k[e] + 1
         return 0
 
     return kernel
@@ -65,7 +71,8 @@ _KERNELS = {k: _kernel_for(k) for k in (SINE, POLYLINE)}
 def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, prev, path,
                   count, near, formation, baseline, which, v_s, ee_off, base_off, own, contacts,
                   internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, end_xy,
-                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, sigma, rate):
+                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, steps_k, sigma,
+                  rate):
     """One control step of B envs (n robots, H preview steps, M = H + 1).
 
     Parameters
@@ -97,6 +104,8 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         (``end_xy`` is its ``end``, ``flimit`` its ``force_limit``), then
         :func:`~.score_kernel.accumulate`'s ``denom``, ``u_max``, ``substeps``; ``acc`` and
         ``counts`` are updated in place.
+    steps_k : ndarray (B,) of int
+        Each env's steps so far (the returned ``steps`` is one more).
 
     Returns
     -------
@@ -106,7 +115,9 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         schedule (:func:`~.reference_kernel.formation_schedule`).
     score : tuple
         ``(err, force, saturation, rows, rewards, env, collided, delivered, terminated,
-        failure)`` as :func:`~.score_kernel.step_terms` names them.
+        failure)`` as :func:`~.score_kernel.step_terms` names them, and the formation error
+        ``env[gap_sum] / denom`` (B,).
+    steps : ndarray (B,) of int
 
     Raises
     ------
@@ -120,12 +131,13 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
                   np.empty(B, dtype=np.int64))
     score_out = (np.empty((4, B, n)), np.empty((B, n)), np.empty((B, n)), np.empty((7, B, n)),
                  np.empty((B, n)), np.zeros((len(ENV_TERMS), B)), np.empty((B, n), np.bool_),
-                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64))
+                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64), np.empty(B))
+    steps = np.empty(B, dtype=np.int64)
     bad = _KERNELS[kind](advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near,
                          formation, baseline, which, v_s, ee_off, base_off, own, contacts,
                          internal, actions, clipped, weights, flimit, pose, intact, peak_grasp,
                          end_xy, tol, term_col, adj, edges, denom, u_max, substeps, acc, counts,
-                         sigma, rate, served_out, score_out)
+                         steps_k, sigma, rate, steps, served_out, score_out)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
-    return served_out, score_out
+    return served_out, score_out, steps

@@ -269,6 +269,8 @@ class TransportTask:
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
         self._denom = np.maximum(2.0 * self._n_edges, 1.0)
+        valid = self.obstacles.valid
+        self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
         self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
         refs, following, tangent, nodes = self._references(rows)
@@ -402,20 +404,19 @@ class TransportTask:
         steps, the references built when first read."""
         kind, which, params = compiled
         T, nodes_k, end = self.T, self._nodes, self._sigma_end
-        valid = self.obstacles.valid
-        detect = bool(valid.shape[1] and valid.any())
+        detect = self._any_obstacle
         if detect:  # the detections need the new sigmas first
             sigma, rate = advance_sigmas(
                 self._sigma, end, T, self._nominal, self._gamma, self._w_pos, self._w_vel,
                 (nodes_k[0, :, 0, 0], nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0],
                  nodes_k[1, :, 1, 0]), (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
                 (self._tangent[:, 0], self._tangent[:, 1]))
-            near = self._detect(_ALL, sigma, self._nominal, end, valid)
+            near = self._detect(_ALL, sigma, self._nominal, end, self.obstacles.valid)
         else:
             B, n = self.num_envs, self.n
             sigma, rate, near = np.empty((B, 2, n)), np.empty((B, 2, n)), self._no_near
         c = new.contacts
-        served, score = compiled_step(
+        served, score, steps = compiled_step(
             kind, not detect, self._sigma, nodes_k, self._tangent,
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
             (end, T, self._nominal, self._gamma, self._w_pos, self._w_vel), self._next_count,
@@ -426,17 +427,16 @@ class TransportTask:
             clipped, self._weight_vector, self.grasp_force_limit, new.object_pose,
             new.grasp_intact, new.peak_grasp_force, self._end, self._tol,
             self.terminate_on_collision, self.adjacency, self._edges, self._denom, self._u_max,
-            np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows, sigma,
-            rate)
-        self.count = self._next_count  # up after a detection now, else down (eq. 26)
-        self.steps = self.steps + 1
+            np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows,
+            self.steps, sigma, rate)
+        self.count, self.steps = self._next_count, steps  # the count: eq. 26's, as above
         sig, phi, nodes, tangent, scales, srates, following = served
         self._sigma, self._rate = sigma, rate
         self._next_count, self._tangent, self._nodes = following, tangent, nodes
         args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
                 self._base_off, scales, srates)
         self._refs, self._pending = None, (args, sig, phi, nodes, scales, sigma)
-        return self._outcome(*score, scales[:, 0])
+        return self._outcome(*score[:-1], scales[:, 0], score[-1])
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
         c = s.contacts
@@ -452,16 +452,16 @@ class TransportTask:
                    np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows)
         return self._outcome(t["err"], t["force"], t["saturation"], t["rows"], t["rewards"],
                              t["env"], t["collided"], t["delivered"], t["terminated"],
-                             t["failure"], refs.scale)
+                             t["failure"], refs.scale, t["env"][_GAP_SUM] / self._denom)
 
     def _outcome(self, err, force, sat, rows, rewards, env, collided, delivered, terminated,
-                 failure, scale) -> StepOutcome:
+                 failure, scale, formation_error) -> StepOutcome:
         """The :class:`StepOutcome` of the score terms (as :func:`~.score_kernel.step_terms`
-        names them) and the current formation scale (B,)."""
+        names them), the current formation scale (B,) and the formation error (B,)."""
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
-        shared = dict(sync_error=env[_SYNC_MAX], formation_error=env[_GAP_SUM] / self._denom,
+        shared = dict(sync_error=env[_SYNC_MAX], formation_error=formation_error,
                       formation_scale=scale, object_to_end=env[_TO_END],
                       object_centroid_gap=env[_CENTROID_GAP])
         return StepOutcome(rewards, rows, per_agent, shared, terminated, delivered, failure)
