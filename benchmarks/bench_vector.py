@@ -7,8 +7,9 @@ procedural family with 5 and 16 agents (a different instance per env; up to
 (traced with ``tracemalloc`` after one step, at ``min(B, 256)`` envs), and, when ``vmas`` is
 installed (``pip install vmas``), VMAS's ``transport`` scenario with 3 agents at the same B
 (``torch.set_num_threads(1)``, CPU). Also the single-env (B = 1) overhead of the env layer
-over its world: PettingZoo ``ExampleA-v0`` step time vs ``BatchIdealWorld.step`` alone with
-the same commands.
+over its world, for the PettingZoo env (``ExampleA-v0``: per-agent dicts in and out) and for the
+natively batched env at B = 1 (arrays in and out): the env's step time vs its
+``BatchIdealWorld.step`` alone with the same (zero) commands.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
@@ -134,16 +135,31 @@ def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int) ->
     return {k: statistics.median(v) for k, v in vals.items()}
 
 
-def single_env_overhead(steps: int = 300) -> float:
-    env = CoopTransportEnv("example_a", backend="ideal", action_format="flat")
-    env.reset(seed=0)
-    zero = {a: np.zeros(4, np.float32) for a in env.agents}
+def single_env_overhead(steps: int = 300, api: str = "pettingzoo") -> float:
+    """(env step - world step) / world step at B = 1 (``api``: "pettingzoo" or "batch").
+
+    Both are timed over the same steps of an episode (20 .. 20 + ``steps`` after a reset): the
+    world's cost depends on the episode time (its disturbance window, 50-55 s in ExampleA).
+    """
+    if api == "pettingzoo":
+        env = CoopTransportEnv("example_a", backend="ideal", action_format="flat")
+        env.reset(seed=0)
+        zero = {a: np.zeros(4, np.float32) for a in env.agents}
+    else:
+        env = nmm_envs.make_env("example_a", num_envs=1)
+        env.reset(seed=0)
+        zero = np.zeros((1, env.n_agents, 4))
+    for _ in range(20):  # warm (the kernels compile at their first call)
+        env.step(zero)
     start = time.perf_counter()
     for _ in range(steps):
         env.step(zero)
     t_env = (time.perf_counter() - start) / steps
+    env.reset(seed=0)  # a new world at the episode's start
     world = env.core.world
-    u = np.zeros((1, 3, 2))
+    u = np.zeros((1, world.n_robots, 2))
+    for _ in range(20):
+        world.step(u, u)
     start = time.perf_counter()
     for _ in range(steps):
         world.step(u, u)
@@ -172,8 +188,10 @@ def main(argv=None) -> None:
         ratio = f"{v / vmas_at[B]:.2f}x" if B in vmas_at and kind != "vmas" else ""
         mem_s = f"{mem:,.0f}" if mem is not None else "-"
         print(f"{kind:<16}{B:>6}{v:>16,.0f}{mem_s:>12}{ratio:>10}")
-    over = statistics.median(single_env_overhead() for _ in range(args.runs))
-    print(f"\nsingle env (B=1) env-layer overhead over its world: {100 * over:.0f}%")
+    print()
+    for api in ("pettingzoo", "batch"):
+        over = statistics.median(single_env_overhead(api=api) for _ in range(args.runs))
+        print(f"single env (B=1) env-layer overhead over its world, {api} API: {100 * over:.0f}%")
 
 
 if __name__ == "__main__":

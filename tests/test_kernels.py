@@ -431,5 +431,11 @@ def test_one_call_task_step_equals_the_step_kernel_by_kernel(family):
     t0, t1 = (env.core.task for env in envs)
     np.testing.assert_array_equal(t0._acc_rows, t1._acc_rows)
     np.testing.assert_array_equal(t0._count_rows, t1._count_rows)
+    # the observation from the references' arrays equals the one from the references
+    core, time_left = envs[0].core, np.linspace(0.0, 1.0, 4)
+    args = (core.task.obstacles, core.task.adjacency, time_left)
+    np.testing.assert_array_equal(
+        core.layout.build(core.state, core.task.references, *args),
+        core.layout.build_served(core.state, core.task.served(), *args))
     for env in envs:
         env.close()

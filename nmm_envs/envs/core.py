@@ -223,7 +223,7 @@ class TransportCore:
         """Observations (B, n, size), float32, of the current state."""
         task = self.task
         time_left = _time_left(self.cycles, float(task.T), self._duration)
-        served = task.served()  # after a compiled step: the references' arrays, unbuilt
+        served = task.served()  # the references' arrays (compiled baselines), not built
         if served is None:
             self.obs = self.layout.build(self.state, task.references, task.obstacles,
                                          task.adjacency, time_left)

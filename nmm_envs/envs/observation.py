@@ -158,12 +158,12 @@ class ObservationLayout:
 
     def build_served(self, s: BatchState, served: tuple, obstacles: PaddedObstacles,
                      adjacency: np.ndarray, time_left: np.ndarray) -> np.ndarray:
-        """:meth:`build` from the task's served pass ``(nodes, sigma, scales)``
+        """:meth:`build` from the arrays of the task's references ``(nodes, sigma, scale)``
         (:meth:`~nmm_envs.task.transport.TransportTask.served`) instead of its
         :class:`References`: the same observations, without building the references."""
         out, own, nb, tail = self._inputs(s, adjacency)
-        nodes, sigma, scales = served
-        _fill_served(out, self._starts, *own, nodes, sigma, scales, time_left, *nb, *tail)
+        nodes, sigma, scale = served
+        _fill_served(out, self._starts, *own, nodes, sigma, scale, time_left, *nb, *tail)
         return self._obstacles(out, s, obstacles)
 
     def _inputs(self, s: BatchState, adjacency: np.ndarray):
@@ -340,12 +340,12 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
 
 @numba.njit(nogil=True)
 def _fill_served(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
-                 nodes, sigma, scales, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel,
+                 nodes, sigma, scale, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel,
                  internal, grasp_force, intact):  # pragma: no cover - compiled
     """:func:`_fill` with the references read from a served pass: ``nodes`` (4, B, 2, H + 1,
-    n, 2), ``sigma`` (B, 2, n) and ``scales`` (B, H + 1) (the current scale is column 0)."""
+    n, 2), ``sigma`` (B, 2, n) and ``scale`` (B,)."""
     _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
           nodes[0, :, 0, 0], nodes[1, :, 0, 0], nodes[2, :, 0, 0], nodes[0, :, 0, 1:],
           nodes[1, :, 0, 1:], nodes[0, :, 1, 0], nodes[1, :, 1, 0], nodes[2, :, 1, 0],
-          nodes[0, :, 1, 1:], nodes[1, :, 1, 1:], sigma[:, 0], sigma[:, 1], scales[:, 0],
+          nodes[0, :, 1, 1:], nodes[1, :, 1, 1:], sigma[:, 0], sigma[:, 1], scale,
           time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force, intact)

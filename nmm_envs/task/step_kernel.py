@@ -29,7 +29,7 @@ def _kernel_for(kind: int):
     served = _SERVED[kind]
 
     @numba.njit(nogil=True, error_model="numpy")
-    def kernel(advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
+    def kernel(advance_here, full, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
                baseline, which, v_s, ee_off, base_off, own, contacts, internal, actions,
                clipped, weights, flimit, pose, intact, peak_grasp, end_xy, tol, term_col, adj,
                edges, denom, u_max, substeps, acc, counts, steps_k, sigma, rate, steps,
@@ -44,7 +44,7 @@ def _kernel_for(kind: int):
         _schedule(count, near, L, a, b, T, scales, srates, following)
         sine, s0, p0, v0, cs, w, dv, theta = baseline
         bad = served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, nominal, end, rate, v_s,
-                     ee_off, base_off, scales, srates, False, sig, phi, nodes, tangent)
+                     ee_off, base_off, scales, srates, full, sig, phi, nodes, tangent)
         if bad:
             return bad
         B, n = sigma.shape[0], sigma.shape[2]
@@ -133,7 +133,9 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
                  np.empty((B, n)), np.zeros((len(ENV_TERMS), B)), np.empty((B, n), np.bool_),
                  np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64), np.empty(B))
     steps = np.empty(B, dtype=np.int64)
-    bad = _KERNELS[kind](advance_here, sigma_k, nodes_k, tangent_k, prev, path, count, near,
+    # ``full`` is False, passed in: a constant in the kernel would compile the served pass
+    # again for a literal argument (the reset's pass takes a run-time bool)
+    bad = _KERNELS[kind](advance_here, False, sigma_k, nodes_k, tangent_k, prev, path, count, near,
                          formation, baseline, which, v_s, ee_off, base_off, own, contacts,
                          internal, actions, clipped, weights, flimit, pose, intact, peak_grasp,
                          end_xy, tol, term_col, adj, edges, denom, u_max, substeps, acc, counts,

@@ -200,6 +200,7 @@ class TransportTask:
         # the references: built from the served pass when first read (``_pending``) or kept
         self._refs = self._pending = None
         self._nodes = None  # the served pass's nodes, where the baselines are compiled
+        self._scale = None  # the current formation scale (B,)
         self.reset_envs(np.arange(B), scenarios)
 
     # ------------------------------------------------------------------------------------
@@ -276,7 +277,7 @@ class TransportTask:
         refs, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
             self._refs, self._next_count, self._tangent = refs, following, tangent
-            self._nodes = nodes
+            self._nodes, self._scale = nodes, refs.scale
         else:
             self._refs = _splice(self.references, rows, refs)
             self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
@@ -286,6 +287,7 @@ class TransportTask:
             else:
                 self._nodes = self._nodes.copy()
                 self._nodes[:, rows] = nodes
+            self._scale = self._refs.scale
         self._pending = None
         return self._refs
 
@@ -296,14 +298,13 @@ class TransportTask:
         return self._refs
 
     def served(self):
-        """``(nodes, sigma, scales)`` of the current references while :attr:`references` is
-        still to be built from them (after a compiled step), else None: nodes (4, B, 2, H + 1,
-        n, 2) of both structures (the preview rows' positions and velocities only), sigma
-        (B, 2, n), scales (B, H + 1) (the current formation scale is column 0)."""
-        if self._pending is None:
+        """``(nodes, sigma, scale)``: the arrays of the current references where the baselines
+        are compiled (else None) -- nodes (4, B, 2, H + 1, n, 2) of both structures now and
+        ahead (position, velocity, acceleration, dGamma/dsigma; the preview rows' positions
+        and velocities only), the path parameters (B, 2, n) and the formation scale (B,)."""
+        if self._nodes is None:
             return None
-        _, _, _, nodes, scales, sigma = self._pending
-        return nodes, sigma, scales
+        return self._nodes, self._sigma, self._scale
 
     @property
     def sigma_ee(self) -> np.ndarray:
@@ -396,7 +397,7 @@ class TransportTask:
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
         self._refs, self._next_count, self._tangent, self._nodes = self._references(_ALL)
-        self._pending = None
+        self._pending, self._scale = None, self._refs.scale
         return self._score(new, self._refs, actions, clipped)
 
     def _advance_compiled(self, compiled, prev, new, actions, clipped) -> StepOutcome:
@@ -433,10 +434,11 @@ class TransportTask:
         sig, phi, nodes, tangent, scales, srates, following = served
         self._sigma, self._rate = sigma, rate
         self._next_count, self._tangent, self._nodes = following, tangent, nodes
+        self._scale = scales[:, 0]
         args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
                 self._base_off, scales, srates)
         self._refs, self._pending = None, (args, sig, phi, nodes, scales, sigma)
-        return self._outcome(*score[:-1], scales[:, 0], score[-1])
+        return self._outcome(*score[:-1], self._scale, score[-1])
 
     def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
         c = s.contacts
