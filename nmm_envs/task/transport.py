@@ -388,17 +388,22 @@ class TransportTask:
 
     def _advance_by_kernel(self, prev, new, actions, clipped) -> StepOutcome:
         """:meth:`advance` one kernel at a time (the path of baselines that are not data)."""
-        refs, T = self.references, self.T
-        self._sigma, self._rate = advance_sigmas(
-            self._sigma, self._sigma_end, T, self._nominal, self._gamma, self._w_pos,
-            self._w_vel, (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel),
-            (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
-            (self._tangent[:, 0], self._tangent[:, 1]))
+        refs = self.references
+        self._sigma, self._rate = self._eq27(
+            (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel), prev)
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
         self._refs, self._next_count, self._tangent, self._nodes = self._references(_ALL)
         self._pending, self._scale = None, self._refs.scale
         return self._score(new, self._refs, actions, clipped)
+
+    def _eq27(self, nodes, prev: BatchState):
+        """New sigmas and rates (B, 2, n) of both structures from the current reference nodes
+        ``nodes`` (EE position, base position, EE velocity, base velocity) and the state at k."""
+        return advance_sigmas(self._sigma, self._sigma_end, self.T, self._nominal, self._gamma,
+                              self._w_pos, self._w_vel, nodes,
+                              (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
+                              (self._tangent[:, 0], self._tangent[:, 1]))
 
     def _advance_compiled(self, compiled, prev, new, actions, clipped) -> StepOutcome:
         """:meth:`advance` in one compiled call (:func:`~.step_kernel.compiled_step`): the same
@@ -407,11 +412,8 @@ class TransportTask:
         T, nodes_k, end = self.T, self._nodes, self._sigma_end
         detect = self._any_obstacle
         if detect:  # the detections need the new sigmas first
-            sigma, rate = advance_sigmas(
-                self._sigma, end, T, self._nominal, self._gamma, self._w_pos, self._w_vel,
-                (nodes_k[0, :, 0, 0], nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0],
-                 nodes_k[1, :, 1, 0]), (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
-                (self._tangent[:, 0], self._tangent[:, 1]))
+            sigma, rate = self._eq27((nodes_k[0, :, 0, 0], nodes_k[0, :, 1, 0],
+                                      nodes_k[1, :, 0, 0], nodes_k[1, :, 1, 0]), prev)
             near = self._detect(_ALL, sigma, self._nominal, end, self.obstacles.valid)
         else:
             B, n = self.num_envs, self.n
