@@ -256,6 +256,58 @@ def test_formation_detections_equal_predict_detections():
 
 
 @pytest.mark.parametrize("which_kind", ["sine", "polyline"])
+def test_compiled_detections_equal_the_states_then_formation_detections(which_kind):
+    """The task's one-loop detection (baseline point, node and box test, nothing stored) gives
+    the flags of evaluating the baseline first and then ``formation_detections``, bitwise, for
+    one parameter set per env, sigmas capped at the end and boxes near the paths."""
+    from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
+    from nmm_envs.task.baseline_batch import BaselineBatch
+    from nmm_envs.task.baseline_kernel import kernel_args
+    from nmm_envs.task.step_kernel import compiled_detections
+
+    rng = np.random.default_rng(7)
+    R, H, la, n, K = 400, 4, 3, 3, 3  # many envs: flags at the edge of the range
+    if which_kind == "sine":
+        items = [SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
+                              rng.uniform(1, 5, 2), sigma_end=20.0) for _ in range(R)]
+    else:
+        items = [PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (5, 2)), axis=0), speed=0.3,
+                                  blend_length=0.4) for _ in range(R)]
+    batch = BaselineBatch(items)
+    kind, which, params = batch.compiled()
+    sigma = rng.uniform(0, 15, (R, n))
+    step, end = rng.uniform(0.05, 0.4, R), np.full(R, 15.5)
+    off, a = rng.normal(size=(R, n, 2)), rng.uniform(0.6, 1.0, R)
+    # boxes around points of each env's own path, some of them not valid
+    centre = batch.position(rng.uniform(0, 16, (R, K))) + rng.normal(0, 1.0, (R, K, 2))
+    half, yaw = rng.uniform(0.1, 0.6, (R, K, 2)), rng.uniform(-1, 1, (R, K))
+    radius = np.hypot(half[..., 0], half[..., 1])
+    valid = rng.uniform(size=(R, K)) < 0.7
+    det = rng.uniform(0.1, 0.8, R)
+    got = compiled_detections(kind, kernel_args(kind, params), which, sigma, step, end, off, a,
+                              centre, half, yaw, radius, valid, det, la, H + 1)
+    sig = np.minimum(sigma[:, None, :] + np.arange(H + 1 + la, dtype=float)[None, :, None]
+                     * step[:, None, None], end[:, None, None])
+    st = batch.evaluate(sig)
+    want = formation_detections(st.pos[:, : H + 1], st.phi[:, : H + 1], st.pos[:, H + 1:],
+                                st.phi[:, H + 1:], off, a, centre, half, yaw, radius, valid,
+                                det, la)
+    np.testing.assert_array_equal(got, want)
+    assert got.shape == (R, H + 1) and got.any() and not got.all()
+    # the broad phase's speed bound holds along every path (and is not vacuous)
+    import numba
+
+    from nmm_envs.task.baseline_kernel import speed_bound
+
+    bound = numba.njit(lambda k, e, p: speed_bound(k, e, p[0], p[3], p[6]))
+    args = kernel_args(kind, params)
+    fine = batch.evaluate(np.linspace(0.0, 16.0, 4000)[None, :].repeat(R, 0))
+    speed = np.hypot(fine.d1[..., 0], fine.d1[..., 1]).max(axis=1)
+    S = np.array([bound(kind, e, args) for e in which])
+    assert (speed <= S * (1 + 1e-12)).all() and (S < 10 * speed).all()  # tight for sines
+
+
+@pytest.mark.parametrize("which_kind", ["sine", "polyline"])
 def test_served_references_equal_baseline_then_nodes(which_kind):
     from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
     from nmm_envs.task.baseline_batch import BaselineBatch

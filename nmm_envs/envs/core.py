@@ -51,19 +51,6 @@ def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no 
 
 
 @numba.njit(nogil=True)
-def _tick(cycles, max_cycles, terminated):  # pragma: no cover - compiled
-    """The cycle counts after a step (B,), the envs truncated there (B,) -- the count reached
-    the env's ``max_cycles`` and the env did not terminate -- and whether any env ended."""
-    new = cycles + 1
-    truncated = np.empty(cycles.shape[0], dtype=np.bool_)
-    ended = False
-    for b in range(cycles.shape[0]):
-        truncated[b] = new[b] >= max_cycles[b] and not terminated[b]
-        ended = ended or truncated[b] or terminated[b]
-    return new, truncated, ended
-
-
-@numba.njit(nogil=True)
 def _time_left(cycles, T, duration):  # pragma: no cover - compiled
     """``max(0, 1 - cycles T / duration)`` (B,): the remaining fraction of the duration."""
     out = np.empty(cycles.shape[0])
@@ -134,7 +121,6 @@ class TransportCore:
             terminate_on_collision=config.terminate_on_collision,
         )
         self.world = None
-        self.cycles = np.zeros(B, dtype=np.int64)
         self._duration = np.full(B, first.duration)
         self._max_cycles = np.full(B, self._cycles_of(first), dtype=np.int64)
         self._u_max = np.full(B, first.u_max)
@@ -145,6 +131,11 @@ class TransportCore:
         fixed = config.scenario
         self._fixed_config = None if fixed is None else fixed.world_config()
         self._fixed_init = None if fixed is None else fixed.team_init()
+
+    @property
+    def cycles(self) -> np.ndarray:
+        """Steps of every env's current episode (B,): the task's count."""
+        return self.task.steps
 
     def _cycles_of(self, sc: Scenario) -> int:
         return int(self.config.max_cycles or sc.max_cycles)
@@ -216,8 +207,6 @@ class TransportCore:
         else:
             self.state = self.world.reset_envs(index, configs, inits)
         self.task.reset_envs(index, scs if procedural else None)
-        self.cycles = self.cycles.copy()
-        self.cycles[index] = 0
 
     def observe(self) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state."""
@@ -241,10 +230,9 @@ class TransportCore:
                        clipped, u_task, u_null)
         prev = self.state
         self.state = self.world.step(u_task, u_null)
-        outcome = self.task.advance(prev, self.state, applied, clipped)
-        self.cycles, truncated, self.any_ended = _tick(self.cycles, self._max_cycles,
-                                                       outcome.terminated)
-        return outcome, truncated, clipped
+        outcome = self.task.advance(prev, self.state, applied, clipped, self._max_cycles)
+        self.any_ended = outcome.any_ended
+        return outcome, outcome.truncated, clipped
 
     def close(self) -> None:
         if self.world is not None:

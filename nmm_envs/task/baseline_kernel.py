@@ -26,7 +26,7 @@ import numpy as np
 from .ramp_kernel import ramp_point
 
 __all__ = ["POLYLINE", "SINE", "baseline_states", "kernel_args", "sine_params", "sine_terms",
-           "state_point", "tangent_rates", "tangent_rates_array"]
+           "speed_bound", "state_point", "tangent_rates", "tangent_rates_array"]
 
 SINE, POLYLINE = 0, 1
 """Kinds of compiled baselines (the first argument of :func:`baseline_states`)."""
@@ -127,6 +127,21 @@ def state_point(kind, x, e, sine, s0, p0, v0, cs, w, dv, theta, angle=True
             ang = ref + ((diff % _TWO_PI) - _PI)
     ra, rb, sq = tangent_rates(b0, b1, c0, c1, e0, e1)
     return a0, a1, b0, b1, c0, c1, ang, ra, rb, sq
+
+
+@numba.njit(nogil=True, inline="always")
+def speed_bound(kind, e, sine, v0, dv):  # pragma: no cover - compiled
+    """An upper bound on ``|X'(sigma)|`` over all sigma of parameter set ``e`` (m per unit
+    sigma): ``|X_r0(s2) - X_r0(s1)| <= |s2 - s1|`` times it. Sine: each axis's
+    ``|v_c| + |A_c / tau_c|``; polyline: ``|V_0| + sum_k |dV_k|`` (each ramp's g' is in [0, 1])."""
+    if kind == SINE:
+        bx = abs(sine[e, 2]) + abs(sine[e, 8])
+        by = abs(sine[e, 3]) + abs(sine[e, 9])
+        return math.sqrt(bx * bx + by * by)
+    out = math.sqrt(v0[e, 0] * v0[e, 0] + v0[e, 1] * v0[e, 1])
+    for k in range(dv.shape[1]):
+        out += math.sqrt(dv[e, k, 0] * dv[e, k, 0] + dv[e, k, 1] * dv[e, k, 1])
+    return out
 
 
 def _states_for(kind: int):

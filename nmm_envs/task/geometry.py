@@ -19,7 +19,9 @@ Conventions
 Formation-transform detection (:func:`detect_obstacles`, :func:`predict_detections`) lives here
 too: it needs only node positions of a structure, which it gets through :class:`FormationLike`;
 the batched form (:func:`formation_detections`) places the nodes itself with eq. 23's compiled
-node formula (:mod:`.node_kernel`, the only other module imported).
+node formula (:mod:`.node_kernel`, the only other module imported); its per-node box test and
+look-ahead flags are compiled helpers that the task's compiled detection
+(:func:`~.step_kernel.compiled_detections`) shares.
 """
 
 from __future__ import annotations
@@ -235,11 +237,38 @@ def formation_detections(pos, phi, pos_ahead, phi_ahead, offsets, scale, centres
     return near
 
 
+@numba.njit(nogil=True, inline="always")
+def node_near_box(x, y, r, centre, half, yaw, radius, valid, rng):  # pragma: no cover - compiled
+    """Whether a valid box of env r comes within ``rng[r]`` of the point (x, y) (the boxes as
+    :func:`formation_detections` takes them; a bounding circle skips far boxes)."""
+    for k in range(centre.shape[1]):
+        if not valid[r, k]:
+            continue
+        dx, dy = x - centre[r, k, 0], y - centre[r, k, 1]
+        lim = rng[r] + radius[r, k] + 1e-9  # |d| >= |p - c| - radius
+        if dx * dx + dy * dy > lim * lim:
+            continue
+        if box_distance(x, y, centre[r, k, 0], centre[r, k, 1], half[r, k, 0], half[r, k, 1],
+                        yaw[r, k]) <= rng[r]:
+            return True
+    return False
+
+
+@numba.njit(nogil=True, inline="always")
+def lookahead_flags(r, hit, la, near):  # pragma: no cover - compiled
+    """``near[r, j] = any(hit[j .. j + la])`` for every flagged step j (``near`` (R, M))."""
+    for j in range(near.shape[1]):
+        for t in range(j, j + la + 1):
+            if hit[t]:
+                near[r, j] = True
+                break
+
+
 @numba.njit(nogil=True)
 def _formation_hits(pos_a, phi_a, pos_b, phi_b, off, scale, centre, half, yaw, radius, valid,
                     rng, la, near):  # pragma: no cover - compiled
     R, Ma, n = phi_a.shape
-    Mb, K = phi_b.shape[1], centre.shape[1]
+    Mb = phi_b.shape[1]
     hit = np.zeros(Ma + Mb, dtype=np.bool_)
     for r in range(R):
         a = scale[r]
@@ -254,25 +283,10 @@ def _formation_hits(pos_a, phi_a, pos_b, phi_b, off, scale, centre, half, yaw, r
                 q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0,
                                a * off[r, i, 0], a * off[r, i, 1], 0.0, 0.0, 0.0, 0.0, bx, by,
                                0.0, 0.0, 0.0, 0.0)
-                x, y = q[0], q[1]
-                for k in range(K):
-                    if not valid[r, k]:
-                        continue
-                    dx, dy = x - centre[r, k, 0], y - centre[r, k, 1]
-                    lim = rng[r] + radius[r, k] + 1e-9  # |d| >= |p - c| - radius
-                    if dx * dx + dy * dy > lim * lim:
-                        continue
-                    if box_distance(x, y, centre[r, k, 0], centre[r, k, 1], half[r, k, 0],
-                                    half[r, k, 1], yaw[r, k]) <= rng[r]:
-                        hit[t] = True
-                        break
-                if hit[t]:
+                if node_near_box(q[0], q[1], r, centre, half, yaw, radius, valid, rng):
+                    hit[t] = True
                     break
-        for j in range(Ma):
-            for t in range(j, j + la + 1):
-                if hit[t]:
-                    near[r, j] = True
-                    break
+        lookahead_flags(r, hit, la, near)
 
 
 def box_signed_distance(

@@ -194,6 +194,10 @@ class StepOutcome:
     terminated, delivered : ndarray (B,) of bool
     failure : ndarray (B,) of int
         Index into ``FAILURES`` (0: none).
+    truncated : ndarray (B,) of bool
+        The env reached its episode length (``max_cycles`` steps) without terminating.
+    any_ended : bool
+        Whether any env terminated or was truncated.
     """
 
     rewards: np.ndarray
@@ -203,6 +207,8 @@ class StepOutcome:
     terminated: np.ndarray
     delivered: np.ndarray
     failure: np.ndarray
+    truncated: np.ndarray
+    any_ended: bool
 
 
 def with_scale_matrix(refs: References) -> References:

@@ -7,19 +7,30 @@ of the new step (:mod:`.reference_kernel`), the step's score terms and the episo
 accumulators (:mod:`.score_kernel`). It composes those modules' kernels (the formulas' one
 home each); what it adds is only the calling: one dispatch instead of five Python-level calls
 and the objects between them, which at B = 1 cost several times the arithmetic.
+
+:func:`compiled_detections` is the formation transform's obstacle detection for the same
+baselines: the baseline's point and tangent (:func:`~.baseline_kernel.state_point`), the node
+(:func:`~.node_kernel.node_point`) and the box test (:func:`~.geometry.node_near_box`) at every
+look-ahead sigma, in one loop that stores nothing between them, for the nodes that a broad
+phase (the baseline's speed bound, :func:`~.baseline_kernel.speed_bound`) leaves: a node that
+stays farther than the detection range from every box over the window is not evaluated there.
 """
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-from .baseline_kernel import POLYLINE, SINE
+from .baseline_kernel import POLYLINE, SINE, speed_bound, state_point
+from .geometry import lookahead_flags, node_near_box
+from .node_kernel import node_point
 from .path_kernel import _advance
 from .reference_kernel import _SERVED, _schedule
 from .score_kernel import ENV_TERMS, _accumulate, _step
 
-__all__ = ["compiled_step"]
+__all__ = ["compiled_detections", "compiled_step"]
 
 _GAP_SUM = ENV_TERMS.index("gap_sum")
 
@@ -32,8 +43,8 @@ def _kernel_for(kind: int):
     def kernel(advance_here, full, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
                baseline, which, v_s, ee_off, base_off, own, contacts, internal, actions,
                clipped, weights, flimit, pose, intact, peak_grasp, end_xy, tol, term_col, adj,
-               edges, denom, u_max, substeps, acc, counts, steps_k, sigma, rate, steps,
-               served_out, score_out):  # pragma: no cover - compiled
+               edges, denom, u_max, substeps, acc, counts, steps_k, max_cycles, sigma, rate,
+               steps, served_out, score_out):  # pragma: no cover - compiled
         end, T, nominal, gamma, w_pos, w_vel = path
         if advance_here:  # else ``sigma`` and ``rate`` hold the update already
             _advance(sigma_k, end, T, nominal, gamma, w_pos, w_vel, nodes_k[0, :, 0, 0],
@@ -46,21 +57,24 @@ def _kernel_for(kind: int):
         bad = served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, nominal, end, rate, v_s,
                      ee_off, base_off, scales, srates, full, sig, phi, nodes, tangent)
         if bad:
-            return bad
+            return bad, False
         B, n = sigma.shape[0], sigma.shape[2]
         sync, sq = np.empty((B, n)), np.empty((4, B, n))
         (err, force, sat, rows, rewards, env, collided, delivered, terminated, failure,
-         formation_error) = score_out
+         formation_error, truncated) = score_out
         _step(own[0], own[1], own[2], own[3], nodes[0, :, 0, 0], nodes[0, :, 1, 0],
               nodes[1, :, 0, 0], nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges,
               contacts[0], contacts[1], contacts[2], internal, actions, clipped, weights, flimit,
               pose, intact, peak_grasp, ee_off, end_xy, tol, end, term_col, sync, sq, err,
               force, sat, rows, rewards, env, collided, delivered, terminated, failure)
         _accumulate(env, denom, u_max, substeps, acc, counts)
+        ended = False
         for e in range(B):
             formation_error[e] = env[_GAP_SUM, e] / denom[e]
             steps[e] = steps_k[e] + 1
-        return 0
+            truncated[e] = steps[e] >= max_cycles[e] and not terminated[e]
+            ended = ended or truncated[e] or terminated[e]
+        return 0, ended
 
     return kernel
 
@@ -71,8 +85,8 @@ _KERNELS = {k: _kernel_for(k) for k in (SINE, POLYLINE)}
 def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, prev, path,
                   count, near, formation, baseline, which, v_s, ee_off, base_off, own, contacts,
                   internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, end_xy,
-                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, steps_k, sigma,
-                  rate):
+                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, steps_k,
+                  max_cycles, sigma, rate):
     """One control step of B envs (n robots, H preview steps, M = H + 1).
 
     Parameters
@@ -106,6 +120,8 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         ``counts`` are updated in place.
     steps_k : ndarray (B,) of int
         Each env's steps so far (the returned ``steps`` is one more).
+    max_cycles : ndarray (B,) of int
+        Episode lengths: an env at that many steps that did not terminate is truncated.
 
     Returns
     -------
@@ -115,9 +131,11 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         schedule (:func:`~.reference_kernel.formation_schedule`).
     score : tuple
         ``(err, force, saturation, rows, rewards, env, collided, delivered, terminated,
-        failure)`` as :func:`~.score_kernel.step_terms` names them, and the formation error
-        ``env[gap_sum] / denom`` (B,).
+        failure)`` as :func:`~.score_kernel.step_terms` names them, the formation error
+        ``env[gap_sum] / denom`` (B,) and the truncations (B,) bool.
     steps : ndarray (B,) of int
+    any_ended : bool
+        Whether any env terminated or was truncated.
 
     Raises
     ------
@@ -131,15 +149,116 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
                   np.empty(B, dtype=np.int64))
     score_out = (np.empty((4, B, n)), np.empty((B, n)), np.empty((B, n)), np.empty((7, B, n)),
                  np.empty((B, n)), np.zeros((len(ENV_TERMS), B)), np.empty((B, n), np.bool_),
-                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64), np.empty(B))
+                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64), np.empty(B),
+                 np.empty(B, np.bool_))
     steps = np.empty(B, dtype=np.int64)
     # ``full`` is False, passed in: a constant in the kernel would compile the served pass
     # again for a literal argument (the reset's pass takes a run-time bool)
-    bad = _KERNELS[kind](advance_here, False, sigma_k, nodes_k, tangent_k, prev, path, count, near,
-                         formation, baseline, which, v_s, ee_off, base_off, own, contacts,
-                         internal, actions, clipped, weights, flimit, pose, intact, peak_grasp,
-                         end_xy, tol, term_col, adj, edges, denom, u_max, substeps, acc, counts,
-                         steps_k, sigma, rate, steps, served_out, score_out)
+    bad, ended = _KERNELS[kind](advance_here, False, sigma_k, nodes_k, tangent_k, prev, path,
+                                count, near, formation, baseline, which, v_s, ee_off, base_off,
+                                own, contacts, internal, actions, clipped, weights, flimit, pose,
+                                intact, peak_grasp, end_xy, tol, term_col, adj, edges, denom,
+                                u_max, substeps, acc, counts, steps_k, max_cycles, sigma, rate,
+                                steps, served_out, score_out)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
-    return served_out, score_out, steps
+    return served_out, score_out, steps, ended
+
+
+_SLACK = 1e-6  # m, added to the broad phase's bound (rounding in the node positions: ~1e-12)
+
+
+def _detections_for(kind: int):
+    """The detection loop compiled for one baseline kind (a constant inside it)."""
+
+    @numba.njit(nogil=True, error_model="numpy")
+    def detect(sigma, step, end, which, sine, s0, p0, v0, cs, w, dv, theta, off, scale, centre,
+               half, yaw, radius, valid, rng, la, near):  # pragma: no cover - compiled
+        R, n = sigma.shape
+        hit = np.zeros(near.shape[1] + la, dtype=np.bool_)
+        live = np.empty(n, dtype=np.bool_)
+        last = hit.shape[0] - 1
+        for r in range(R):
+            e, a = which[r], scale[r]
+            # broad phase: node i stays within rho_i of the baseline's point at its sigma now
+            # over the window, so a box farther than rho_i + its radius + the range is missed
+            speed = speed_bound(kind, e, sine, v0, dv)
+            near_any = False
+            for i in range(n):
+                x = sigma[r, i]
+                x0, y0, _, _, _, _, _, _, _, _ = state_point(kind, x, e, sine, s0, p0, v0, cs, w,
+                                                             dv, theta, False)
+                ox, oy = a * off[r, i, 0], a * off[r, i, 1]
+                rho = ((min(x + last * step[r], end[r]) - x) * speed
+                       + math.sqrt(ox * ox + oy * oy) + rng[r] + _SLACK)
+                live[i] = False
+                for k in range(centre.shape[1]):
+                    if valid[r, k]:
+                        dx, dy = x0 - centre[r, k, 0], y0 - centre[r, k, 1]
+                        lim = rho + radius[r, k]
+                        if dx * dx + dy * dy <= lim * lim:
+                            live[i] = near_any = True
+                            break
+            if not near_any:
+                continue  # near[r] stays False
+            for t in range(hit.shape[0]):  # narrow phase, the nodes that may come near
+                hit[t] = False
+                for i in range(n):
+                    if not live[i]:
+                        continue
+                    x = min(sigma[r, i] + t * step[r], end[r])
+                    x0, y0, _, _, _, _, ang, _, _, _ = state_point(kind, x, e, sine, s0, p0, v0,
+                                                                   cs, w, dv, theta)
+                    q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0,
+                                   a * off[r, i, 0], a * off[r, i, 1], 0.0, 0.0, 0.0, 0.0, x0, y0,
+                                   0.0, 0.0, 0.0, 0.0)
+                    if node_near_box(q[0], q[1], r, centre, half, yaw, radius, valid, rng):
+                        hit[t] = True
+                        break
+            lookahead_flags(r, hit, la, near)
+
+    return detect
+
+
+_DETECTIONS = {}  # compiled at first use: only scenarios with obstacles detect
+
+
+def compiled_detections(kind: int, baseline, which, sigma, step, end, offsets, scale, centres,
+                        half_extents, yaw, radius, valid, detection_range, lookahead_steps: int,
+                        steps: int) -> np.ndarray:
+    """The formation transform's detection flags (R, M) of R envs' base formations.
+
+    The flag of step j (j = 0 .. M - 1) says whether any valid box comes within the detection
+    range of a node ``X_r0 + R(phi) (a l_i)`` of the unshrunk formation at the sigmas
+    ``min(sigma + t T v_s, sigma_end)`` of any t = j .. j + ``lookahead_steps`` -- the same
+    flags as :func:`~.geometry.formation_detections` of the baseline's states there. Node i is
+    evaluated at those sigmas only if a valid box's bounding circle comes within
+    ``rho_i = (sigma_last - sigma_i) S + a |l_i| + range`` of the baseline's point at its sigma
+    now (S: the baseline's speed bound): farther boxes cannot be within range of it.
+
+    Parameters
+    ----------
+    kind, baseline, which
+        The baselines' kind, :func:`~.baseline_kernel.kernel_args` and each env's parameter set
+        (R,).
+    sigma : ndarray (R, n)
+        The base nodes' path parameters now; ``step`` (R,) their advance per step (T v_s),
+        ``end`` (R,) sigma_end.
+    offsets, scale
+        Node offsets l_i (R, n, 2), m, and the untransformed scale a (R,).
+    centres, half_extents, yaw, radius, valid, detection_range
+        As :func:`~.geometry.formation_detections` (R envs' padded boxes).
+    lookahead_steps : int
+    steps : int
+        M, the number of flagged steps (the preview horizon + 1).
+
+    Returns
+    -------
+    ndarray (R, M) of bool
+    """
+    if kind not in _DETECTIONS:
+        _DETECTIONS[kind] = _detections_for(kind)
+    near = np.zeros((len(sigma), int(steps)), dtype=np.bool_)
+    _DETECTIONS[kind](sigma, step, end, which, *baseline, offsets, scale, centres, half_extents,
+                      yaw, radius, valid, detection_range, int(lookahead_steps), near)
+    return near

@@ -68,7 +68,7 @@ from .path_kernel import advance_sigmas
 from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
 from .score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate, step_terms
-from .step_kernel import compiled_step
+from .step_kernel import compiled_detections, compiled_step
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -354,14 +354,22 @@ class TransportTask:
         """Detection flags (R, H + 1): an obstacle within the detection range of the unshrunk
         base formation's nodes at steps k + j .. k + j + lookahead (j = 0 .. H).
 
-        The baseline at the base nodes' sigmas of those steps, then one compiled pass
-        (:func:`~.geometry.formation_detections`).
+        Compiled baselines: one compiled loop (:func:`~.step_kernel.compiled_detections`);
+        others: the baseline at the base nodes' sigmas of those steps, then one compiled pass
+        (:func:`~.geometry.formation_detections`). Both give the same flags.
         """
         H, la = self.horizon, self.lookahead
+        ob = self.obstacles
+        compiled = self.baselines.compiled(rows)
+        if compiled is not None:
+            kind, which, params = compiled
+            return compiled_detections(kind, kernel_args(kind, params), which, sigma[:, 1], step,
+                                       end, self._base_off[rows], self._tr_a[rows],
+                                       ob.centre[rows], ob.half[rows], ob.yaw[rows],
+                                       ob.radius[rows], valid, self._range[rows], la, H + 1)
         sig = np.minimum(sigma[:, 1, None, :] + _steps(H + 1 + la, step)[..., None],
                          end[:, None, None])  # (R, H + 1 + la, n)
         b = self.baselines.evaluate(sig, rows)
-        ob = self.obstacles
         return formation_detections(b.pos[:, : H + 1], b.phi[:, : H + 1], b.pos[:, H + 1:],
                                     b.phi[:, H + 1:], self._base_off[rows], self._tr_a[rows],
                                     ob.centre[rows], ob.half[rows], ob.yaw[rows],
@@ -369,7 +377,7 @@ class TransportTask:
 
     # ------------------------------------------------------------------------------------
     def advance(self, prev: BatchState, new: BatchState, actions: np.ndarray,
-                clipped: np.ndarray) -> StepOutcome:
+                clipped: np.ndarray, max_cycles: np.ndarray) -> StepOutcome:
         """Account for the transitions ``prev -> new`` of every env driven by ``actions``.
 
         Parameters
@@ -380,13 +388,16 @@ class TransportTask:
             Applied normalised actions (after clipping to [-1, 1]): task x, y, null x, y.
         clipped : ndarray (B, n)
             Number of action components that had to be clipped.
+        max_cycles : ndarray (B,) of int
+            Each env's episode length, steps: an env that reaches it without terminating is
+            truncated.
         """
         compiled = None if self._nodes is None else self.baselines.compiled()
         if compiled is not None:
-            return self._advance_compiled(compiled, prev, new, actions, clipped)
-        return self._advance_by_kernel(prev, new, actions, clipped)
+            return self._advance_compiled(compiled, prev, new, actions, clipped, max_cycles)
+        return self._advance_by_kernel(prev, new, actions, clipped, max_cycles)
 
-    def _advance_by_kernel(self, prev, new, actions, clipped) -> StepOutcome:
+    def _advance_by_kernel(self, prev, new, actions, clipped, max_cycles) -> StepOutcome:
         """:meth:`advance` one kernel at a time (the path of baselines that are not data)."""
         refs = self.references
         self._sigma, self._rate = self._eq27(
@@ -395,7 +406,7 @@ class TransportTask:
         self.steps = self.steps + 1
         self._refs, self._next_count, self._tangent, self._nodes = self._references(_ALL)
         self._pending, self._scale = None, self._refs.scale
-        return self._score(new, self._refs, actions, clipped)
+        return self._score(new, self._refs, actions, clipped, max_cycles)
 
     def _eq27(self, nodes, prev: BatchState):
         """New sigmas and rates (B, 2, n) of both structures from the current reference nodes
@@ -405,7 +416,8 @@ class TransportTask:
                               (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
                               (self._tangent[:, 0], self._tangent[:, 1]))
 
-    def _advance_compiled(self, compiled, prev, new, actions, clipped) -> StepOutcome:
+    def _advance_compiled(self, compiled, prev, new, actions, clipped,
+                          max_cycles) -> StepOutcome:
         """:meth:`advance` in one compiled call (:func:`~.step_kernel.compiled_step`): the same
         steps, the references built when first read."""
         kind, which, params = compiled
@@ -419,7 +431,7 @@ class TransportTask:
             B, n = self.num_envs, self.n
             sigma, rate, near = np.empty((B, 2, n)), np.empty((B, 2, n)), self._no_near
         c = new.contacts
-        served, score, steps = compiled_step(
+        served, score, steps, ended = compiled_step(
             kind, not detect, self._sigma, nodes_k, self._tangent,
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
             (end, T, self._nominal, self._gamma, self._w_pos, self._w_vel), self._next_count,
@@ -431,7 +443,7 @@ class TransportTask:
             new.grasp_intact, new.peak_grasp_force, self._end, self._tol,
             self.terminate_on_collision, self.adjacency, self._edges, self._denom, self._u_max,
             np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows,
-            self.steps, sigma, rate)
+            self.steps, max_cycles, sigma, rate)
         self.count, self.steps = self._next_count, steps  # the count: eq. 26's, as above
         sig, phi, nodes, tangent, scales, srates, following = served
         self._sigma, self._rate = sigma, rate
@@ -440,9 +452,10 @@ class TransportTask:
         args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
                 self._base_off, scales, srates)
         self._refs, self._pending = None, (args, sig, phi, nodes, scales, sigma)
-        return self._outcome(*score[:-1], self._scale, score[-1])
+        return self._outcome(*score[:-2], self._scale, *score[-2:], ended)
 
-    def _score(self, s: BatchState, refs: References, actions, clipped) -> StepOutcome:
+    def _score(self, s: BatchState, refs: References, actions, clipped,
+               max_cycles) -> StepOutcome:
         c = s.contacts
         t = step_terms(
             (s.ee_pos, s.base_pos, s.ee_vel, s.base_vel),
@@ -454,21 +467,26 @@ class TransportTask:
             self.terminate_on_collision)
         accumulate(t["env"], self._denom, self._u_max,
                    np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows)
+        terminated = t["terminated"]
+        truncated = (self.steps >= max_cycles) & ~terminated
         return self._outcome(t["err"], t["force"], t["saturation"], t["rows"], t["rewards"],
-                             t["env"], t["collided"], t["delivered"], t["terminated"],
-                             t["failure"], refs.scale, t["env"][_GAP_SUM] / self._denom)
+                             t["env"], t["collided"], t["delivered"], terminated, t["failure"],
+                             refs.scale, t["env"][_GAP_SUM] / self._denom, truncated,
+                             bool((terminated | truncated).any()))
 
     def _outcome(self, err, force, sat, rows, rewards, env, collided, delivered, terminated,
-                 failure, scale, formation_error) -> StepOutcome:
+                 failure, scale, formation_error, truncated, any_ended) -> StepOutcome:
         """The :class:`StepOutcome` of the score terms (as :func:`~.score_kernel.step_terms`
-        names them), the current formation scale (B,) and the formation error (B,)."""
+        names them), the current formation scale (B,), the formation error (B,), the
+        truncations (B,) and whether any env ended."""
         per_agent = dict(ee_error=err[0], base_error=err[1], ee_velocity_error=err[2],
                          base_velocity_error=err[3], internal_force=force, collision=collided,
                          saturation=sat)
         shared = dict(sync_error=env[_SYNC_MAX], formation_error=formation_error,
                       formation_scale=scale, object_to_end=env[_TO_END],
                       object_centroid_gap=env[_CENTROID_GAP])
-        return StepOutcome(rewards, rows, per_agent, shared, terminated, delivered, failure)
+        return StepOutcome(rewards, rows, per_agent, shared, terminated, delivered, failure,
+                           truncated, any_ended)
 
     def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
         """Aggregates over env ``b``'s episode so far (RMS over steps and robots).
