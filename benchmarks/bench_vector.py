@@ -11,6 +11,11 @@ over its world, for the PettingZoo env (``ExampleA-v0``: per-agent dicts in and 
 natively batched env at B = 1 (arrays in and out): the env's step time vs its
 ``BatchIdealWorld.step`` alone with the same (zero) commands.
 
+The windows start with every env at the start of an episode, so few of them end inside a
+window; the ``steady-state`` column adds what a long run pays on top: one auto-reset per env
+per episode (random actions end an episode at its ``max_cycles``), from the measured cost of
+one env's reset (a procedural reset draws a new instance: tens of ms).
+
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
 Medians over ``--runs`` rounds; a round times one window of ``--seconds`` on every env of that B
@@ -55,6 +60,29 @@ def bytes_per_env(kind: str, B: int) -> float:
     tracemalloc.stop()
     env.close()
     return size / B
+
+
+def reset_cost(kind: str, repeats: int = 7) -> tuple[float, int]:
+    """(seconds to auto-reset one env, its episode length in steps): the median of ``repeats``
+    single-env resets in a batch of 8 (a procedural reset draws a new instance) and the
+    episode's ``max_cycles`` (where random actions end it)."""
+    env = _ours(kind, 8)
+    env.reset(seed=0)
+    times = []
+    for r in range(repeats):
+        start = time.perf_counter()
+        env.core.reset_envs([r % 8])
+        times.append(time.perf_counter() - start)
+    length = int(env.core.max_cycles[0])
+    env.close()
+    return statistics.median(times), length
+
+
+def steady_state(speed: float, kind: str, n_agents: int, cost: tuple[float, int]) -> float:
+    """Agent-steps/s with every env auto-resetting once per episode (``cost`` from
+    :func:`reset_cost`): ``1 / (1 / speed + reset_s / (length n))``."""
+    reset_s, length = cost
+    return 1.0 / (1.0 / speed + reset_s / (length * n_agents))
 
 
 class _Ours:
@@ -182,12 +210,21 @@ def main(argv=None) -> None:
         speeds = time_batch(args.kinds, B, args.seconds, args.runs, args.max_procedural)
         for kind, v in speeds.items():
             rows.append((kind, B, v, None if kind == "vmas" else bytes_per_env(kind, B)))
-    print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}")
+    costs = {k: reset_cost(k) for k in args.kinds}
+    agents = {k: 3 if k == "example_a" else int(k.split("_n")[1]) for k in args.kinds}
+    print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}"
+          f"{'steady-state':>15}")
     vmas_at = {B: v for k, B, v, _ in rows if k == "vmas"}
     for kind, B, v, mem in rows:
         ratio = f"{v / vmas_at[B]:.2f}x" if B in vmas_at and kind != "vmas" else ""
         mem_s = f"{mem:,.0f}" if mem is not None else "-"
-        print(f"{kind:<16}{B:>6}{v:>16,.0f}{mem_s:>12}{ratio:>10}")
+        steady = (f"{steady_state(v, kind, agents[kind], costs[kind]):,.0f}" if kind in costs
+                  else "")
+        print(f"{kind:<16}{B:>6}{v:>16,.0f}{mem_s:>12}{ratio:>10}{steady:>15}")
+    print()
+    for kind, (reset_s, length) in costs.items():
+        print(f"{kind}: one auto-reset {1e3 * reset_s:.1f} ms per env, episodes of {length} "
+              "steps (steady-state: every env resetting once per episode)")
     print()
     for api in ("pettingzoo", "batch"):
         over = statistics.median(single_env_overhead(api=api) for _ in range(args.runs))
