@@ -454,6 +454,42 @@ def _assert_same(a, b, path="") -> None:
 
 @pytest.mark.filterwarnings("ignore:initial state adjusted")
 @pytest.mark.parametrize("family", ["example_a", "example_b", "procedural"])
+def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
+    """Envs reset while the others go on: references left unbuilt across the reset (their
+    arrays spliced, the deferred preview pass's inputs taken from the task after it) equal the
+    ones built before the reset and spliced, in every field, and so do the observations."""
+    import nmm_envs
+    from nmm_envs.task.transport import _served_refs
+
+    envs = [nmm_envs.make_env(family, num_envs=4, init_noise=0.02) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=3)
+    rng = np.random.default_rng(5)
+    for k, rows in enumerate([[1, 3], [0], [2, 3], [1]]):
+        for _ in range(110 if k == 0 else 3 + k):  # ExampleB's formation shrinks by 110
+            a = rng.uniform(-1, 1, (4, envs[0].core.n, 4)) * (k > 0)
+            _assert_same(*(env.step(a) for env in envs))
+            assert envs[1].core.task.references is not None  # built at every step
+        for env in envs:
+            env.core.reset_envs(rows)
+        assert envs[0].core.task._refs is None  # unbuilt across the reset
+        assert envs[1].core.task._pending is None  # built, then spliced
+        _assert_same(*(env.core.observe() for env in envs))
+        # what the unbuilt ones become when read (built here as a copy: they stay unbuilt)
+        ref0, ref1 = _served_refs(*envs[0].core.task._pending), envs[1].core.task.references
+        for part in ("ee", "base", "ee_preview", "base_preview"):
+            for f in ("sigma", "pos", "vel", "acc", "dpos_dsigma", "phi"):
+                np.testing.assert_array_equal(getattr(getattr(ref0, part), f),
+                                              getattr(getattr(ref1, part), f),
+                                              err_msg=f"{k} {part}.{f}")
+        np.testing.assert_array_equal(ref0.scale, ref1.scale)
+        np.testing.assert_array_equal(ref0.sigma_ee, ref1.sigma_ee)
+    for env in envs:
+        env.close()
+
+
+@pytest.mark.filterwarnings("ignore:initial state adjusted")
+@pytest.mark.parametrize("family", ["example_a", "example_b", "procedural"])
 def test_one_call_task_step_equals_the_step_kernel_by_kernel(family):
     """The task's step as one compiled call (``step_kernel.compiled_step``, the path of every
     shipped scenario) gives exactly what its kernels give called one by one: observations,

@@ -231,8 +231,9 @@ class TransportTask:
         self._edges[b] = np.triu(adj, 1)
         self._n_edges[b] = self._edges[b].sum()
 
-    def reset_envs(self, index, scenarios=None) -> References:
-        """Start the envs ``index`` again (with new scenarios for them, if given)."""
+    def reset_envs(self, index, scenarios=None) -> None:
+        """Start the envs ``index`` again (with new scenarios for them, if given); their
+        references follow (:attr:`references`)."""
         index = np.asarray(index, dtype=np.int64).ravel()
         if scenarios is not None:
             scenarios = list(scenarios)
@@ -274,22 +275,48 @@ class TransportTask:
         self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
         self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
-        refs, following, tangent, nodes = self._references(rows)
+        made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
-            self._refs, self._next_count, self._tangent = refs, following, tangent
-            self._nodes, self._scale = nodes, refs.scale
+            self._next_count, self._tangent, self._nodes = following, tangent, nodes
+            if nodes is None:
+                self._refs, self._pending, self._scale = made, None, made.scale
+            else:  # built when first read
+                self._refs, self._pending, self._scale = None, made, made[4][:, 0]
+            return
+        self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
+        self._next_count[rows], self._tangent[rows] = following, tangent
+        lazy = nodes is not None and self._nodes is not None
+        if lazy:
+            self._nodes = self._nodes.copy()
+            self._nodes[:, rows] = nodes
         else:
-            self._refs = _splice(self.references, rows, refs)
-            self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
-            self._next_count[rows], self._tangent[rows] = following, tangent
-            if nodes is None or self._nodes is None:
-                self._nodes = None
-            else:
-                self._nodes = self._nodes.copy()
-                self._nodes[:, rows] = nodes
-            self._scale = self._refs.scale
-        self._pending = None
-        return self._refs
+            self._nodes = None
+        if lazy and self._pending is not None:  # the references stay unbuilt
+            self._pending = self._splice_pending(rows, made)
+            self._scale = self._pending[4][:, 0]
+            return
+        new = made if nodes is None else _served_refs(*made)
+        self._refs, self._pending = _splice(self.references, rows, new), None
+        self._scale = self._refs.scale
+
+    def _splice_pending(self, rows, new: tuple) -> tuple:
+        """The unbuilt references' arrays (``_pending``) with the envs ``rows`` replaced by
+        ``new``'s (their served pass at the reset). The deferred pass's inputs are the task's
+        arrays after the reset: the other envs' rows are the ones it had (every array is
+        replaced at a reset, never mutated), and the pass is row by row."""
+        old_args, sig, phi, _, scales, _ = self._pending
+        new_args, new_sig, new_phi, _, new_scales, _ = new
+
+        def put(a, b):
+            out = a.copy()
+            out[rows] = b
+            return out
+
+        scales = put(scales, new_scales)
+        args = (*self.baselines.compiled(), self._sigma, self._nominal, self._sigma_end,
+                self._rate, self._v_s, self._ee_off, self._base_off, scales,
+                put(old_args[-1], new_args[-1]))
+        return args, put(sig, new_sig), put(phi, new_phi), self._nodes, scales, self._sigma
 
     @property
     def references(self) -> References:
@@ -317,7 +344,8 @@ class TransportTask:
     def _references(self, rows):
         """References now and H steps ahead, the transform's count at the next step, the
         current nodes' unit tangents (R, 2, n, 2) and, where the baselines are compiled, the
-        served pass's nodes (else None), for ``rows``."""
+        served pass's nodes (else None), for ``rows``. Compiled baselines give the references
+        unbuilt: the arguments of :func:`_served_refs`."""
         H, T = self.horizon, self.T
         pick = _whole if rows is _ALL else (lambda a: a[rows])  # every env: no views
         sigma, v_s, end = pick(self._sigma), pick(self._v_s), pick(self._sigma_end)
@@ -336,7 +364,7 @@ class TransportTask:
             args = (*compiled, sigma, step, end, rate, v_s, ee_off, base_off, scales, rates)
             tangent = np.empty((R, 2, self.n, 2))  # the current nodes' (cos phi, sin phi)
             sig, phi, nodes = served_references(*args, full=False, tangent_out=tangent)
-            return _served_refs(args, sig, phi, nodes, scales, sigma), following, tangent, nodes
+            return (args, sig, phi, nodes, scales, sigma), following, tangent, nodes
         sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                          end[:, None, None, None])  # (R, 2, H + 1, n)
         b = self.baselines.evaluate(sig, rows)
@@ -404,7 +432,8 @@ class TransportTask:
             (refs.ee.pos, refs.base.pos, refs.ee.vel, refs.base.vel), prev)
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
-        self._refs, self._next_count, self._tangent, self._nodes = self._references(_ALL)
+        made, self._next_count, self._tangent, self._nodes = self._references(_ALL)
+        self._refs = made if self._nodes is None else _served_refs(*made)
         self._pending, self._scale = None, self._refs.scale
         return self._score(new, self._refs, actions, clipped, max_cycles)
 
