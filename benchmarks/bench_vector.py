@@ -14,7 +14,7 @@ natively batched env at B = 1 (arrays in and out): the env's step time vs its
 The windows start with every env at the start of an episode, so few of them end inside a
 window; the ``steady-state`` column adds what a long run pays on top: one auto-reset per env
 per episode (random actions end an episode at its ``max_cycles``), from the measured cost of
-one env's reset (a procedural reset draws a new instance: tens of ms).
+one env's reset in that batch (a procedural reset draws a new instance: tens of ms).
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
@@ -62,20 +62,18 @@ def bytes_per_env(kind: str, B: int) -> float:
     return size / B
 
 
-def reset_cost(kind: str, repeats: int = 7) -> tuple[float, int]:
-    """(seconds to auto-reset one env, its episode length in steps): the median of ``repeats``
-    single-env resets in a batch of 8 (a procedural reset draws a new instance) and the
-    episode's ``max_cycles`` (where random actions end it)."""
-    env = _ours(kind, 8)
-    env.reset(seed=0)
+def reset_cost(env, repeats: int = 5) -> tuple[float, int]:
+    """(seconds to auto-reset one env, its episode length in steps) of a built batch: the
+    median of ``repeats`` single-env resets with the observation after them, as the auto-reset
+    does (a procedural reset draws a new instance), and the episode's ``max_cycles`` (where
+    random actions end it)."""
     times = []
     for r in range(repeats):
         start = time.perf_counter()
-        env.core.reset_envs([r % 8])
+        env.core.reset_envs([r % env.num_envs])
+        env.core.observe()
         times.append(time.perf_counter() - start)
-    length = int(env.core.max_cycles[0])
-    env.close()
-    return statistics.median(times), length
+    return statistics.median(times), int(env.core.max_cycles[0])
 
 
 def steady_state(speed: float, kind: str, n_agents: int, cost: tuple[float, int]) -> float:
@@ -148,7 +146,8 @@ def _has_vmas() -> bool:
 def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int) -> dict:
     """Agent-steps/s of every kind (and VMAS when installed) at batch size B: ``runs`` rounds,
     each timing one window of ``seconds`` per env in turn, so that all of them share the
-    machine's state at that moment (medians over the rounds)."""
+    machine's state at that moment (medians over the rounds); and our kinds' reset costs at B
+    (:func:`reset_cost`)."""
     envs = {k: _Ours(k, B) for k in kinds if not (k.startswith("procedural")
                                                    and B > max_procedural)}
     if _has_vmas():
@@ -157,10 +156,12 @@ def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int) ->
     for _ in range(runs):
         for k, env in envs.items():
             vals[k].append(env.window(seconds))
+    costs = {}
     for k, env in envs.items():
         if k != "vmas":
+            costs[k] = reset_cost(env.env)
             env.close()
-    return {k: statistics.median(v) for k, v in vals.items()}
+    return {k: statistics.median(v) for k, v in vals.items()}, costs
 
 
 def single_env_overhead(steps: int = 300, api: str = "pettingzoo") -> float:
@@ -205,12 +206,12 @@ def main(argv=None) -> None:
     p.add_argument("--max-procedural", type=int, default=1024,
                    help="largest procedural batch (its reset draws B scenarios, ~20-70 ms each)")
     args = p.parse_args(argv)
-    rows = []
+    rows, costs = [], {}
     for B in tqdm(args.batches, desc="bench_vector"):
-        speeds = time_batch(args.kinds, B, args.seconds, args.runs, args.max_procedural)
+        speeds, cost = time_batch(args.kinds, B, args.seconds, args.runs, args.max_procedural)
+        costs.update({(kind, B): c for kind, c in cost.items()})
         for kind, v in speeds.items():
             rows.append((kind, B, v, None if kind == "vmas" else bytes_per_env(kind, B)))
-    costs = {k: reset_cost(k) for k in args.kinds}
     agents = {k: 3 if k == "example_a" else int(k.split("_n")[1]) for k in args.kinds}
     print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}"
           f"{'steady-state':>15}")
@@ -218,12 +219,12 @@ def main(argv=None) -> None:
     for kind, B, v, mem in rows:
         ratio = f"{v / vmas_at[B]:.2f}x" if B in vmas_at and kind != "vmas" else ""
         mem_s = f"{mem:,.0f}" if mem is not None else "-"
-        steady = (f"{steady_state(v, kind, agents[kind], costs[kind]):,.0f}" if kind in costs
-                  else "")
+        steady = (f"{steady_state(v, kind, agents[kind], costs[kind, B]):,.0f}"
+                  if (kind, B) in costs else "")
         print(f"{kind:<16}{B:>6}{v:>16,.0f}{mem_s:>12}{ratio:>10}{steady:>15}")
     print()
-    for kind, (reset_s, length) in costs.items():
-        print(f"{kind}: one auto-reset {1e3 * reset_s:.1f} ms per env, episodes of {length} "
+    for (kind, B), (reset_s, length) in costs.items():
+        print(f"{kind} B={B}: one env's auto-reset {1e3 * reset_s:.1f} ms, episodes of {length} "
               "steps (steady-state: every env resetting once per episode)")
     print()
     for api in ("pettingzoo", "batch"):

@@ -255,25 +255,31 @@ def test_formation_detections_equal_predict_detections():
     assert got.any() and not got.all()
 
 
-@pytest.mark.parametrize("which_kind", ["sine", "polyline"])
-def test_compiled_detections_equal_the_states_then_formation_detections(which_kind):
-    """The task's one-loop detection (baseline point, node and box test, nothing stored) gives
-    the flags of evaluating the baseline first and then ``formation_detections``, bitwise, for
-    one parameter set per env, sigmas capped at the end and boxes near the paths."""
+def _baseline_batch(rng, which_kind: str, R: int):
+    """R random sine or polyline baselines (one parameter set each) as a BaselineBatch."""
     from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
     from nmm_envs.task.baseline_batch import BaselineBatch
-    from nmm_envs.task.baseline_kernel import kernel_args
-    from nmm_envs.task.step_kernel import compiled_detections
 
-    rng = np.random.default_rng(7)
-    R, H, la, n, K = 400, 4, 3, 3, 3  # many envs: flags at the edge of the range
     if which_kind == "sine":
         items = [SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
                               rng.uniform(1, 5, 2), sigma_end=20.0) for _ in range(R)]
     else:
         items = [PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (5, 2)), axis=0), speed=0.3,
                                   blend_length=0.4) for _ in range(R)]
-    batch = BaselineBatch(items)
+    return BaselineBatch(items)
+
+
+@pytest.mark.parametrize("which_kind", ["sine", "polyline"])
+def test_compiled_detections_equal_the_states_then_formation_detections(which_kind):
+    """The task's one-loop detection (baseline point, node and box test, nothing stored) gives
+    the flags of evaluating the baseline first and then ``formation_detections``, bitwise, for
+    one parameter set per env, sigmas capped at the end and boxes near the paths."""
+    from nmm_envs.task.baseline_kernel import kernel_args
+    from nmm_envs.task.step_kernel import compiled_detections
+
+    rng = np.random.default_rng(7)
+    R, H, la, n, K = 400, 4, 3, 3, 3  # many envs: flags at the edge of the range
+    batch = _baseline_batch(rng, which_kind, R)
     kind, which, params = batch.compiled()
     sigma = rng.uniform(0, 15, (R, n))
     step, end = rng.uniform(0.05, 0.4, R), np.full(R, 15.5)
@@ -309,20 +315,12 @@ def test_compiled_detections_equal_the_states_then_formation_detections(which_ki
 
 @pytest.mark.parametrize("which_kind", ["sine", "polyline"])
 def test_served_references_equal_baseline_then_nodes(which_kind):
-    from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
-    from nmm_envs.task.baseline_batch import BaselineBatch
     from nmm_envs.task.node_kernel import preview_nodes
     from nmm_envs.task.reference_kernel import served_references
 
     rng = np.random.default_rng(4)
     R, H, n = 4, 3, 3
-    if which_kind == "sine":
-        items = [SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
-                              rng.uniform(1, 5, 2), sigma_end=20.0) for _ in range(R)]
-    else:
-        items = [PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (5, 2)), axis=0), speed=0.3,
-                                  blend_length=0.4) for _ in range(R)]
-    batch = BaselineBatch(items)
+    batch = _baseline_batch(rng, which_kind, R)
     sigma = rng.uniform(0, 15, (R, 2, n))
     sigma[0] = sigma[0, 0, 0]  # repeated sigmas (the reuse path)
     step, end = rng.uniform(0.05, 0.2, R), np.full(R, 15.5)

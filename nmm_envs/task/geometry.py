@@ -255,6 +255,16 @@ def node_near_box(x, y, r, centre, half, yaw, radius, valid, rng):  # pragma: no
 
 
 @numba.njit(nogil=True, inline="always")
+def formation_node_near(ang, bx, by, ox, oy, r, centre, half, yaw, radius, valid,
+                        rng):  # pragma: no cover - compiled
+    """Whether the node ``X_r0 + R(phi) (ox, oy)`` (eq. 23 at the baseline point (bx, by) with
+    tangent angle ``ang``) comes within range of a valid box of env r (:func:`node_near_box`)."""
+    q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0, ox, oy, 0.0, 0.0, 0.0, 0.0,
+                   bx, by, 0.0, 0.0, 0.0, 0.0)
+    return node_near_box(q[0], q[1], r, centre, half, yaw, radius, valid, rng)
+
+
+@numba.njit(nogil=True, inline="always")
 def lookahead_flags(r, hit, la, near):  # pragma: no cover - compiled
     """``near[r, j] = any(hit[j .. j + la])`` for every flagged step j (``near`` (R, M))."""
     for j in range(near.shape[1]):
@@ -280,10 +290,8 @@ def _formation_hits(pos_a, phi_a, pos_b, phi_b, off, scale, centre, half, yaw, r
                 else:
                     u = t - Ma
                     ang, bx, by = phi_b[r, u, i], pos_b[r, u, i, 0], pos_b[r, u, i, 1]
-                q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0,
-                               a * off[r, i, 0], a * off[r, i, 1], 0.0, 0.0, 0.0, 0.0, bx, by,
-                               0.0, 0.0, 0.0, 0.0)
-                if node_near_box(q[0], q[1], r, centre, half, yaw, radius, valid, rng):
+                if formation_node_near(ang, bx, by, a * off[r, i, 0], a * off[r, i, 1], r,
+                                       centre, half, yaw, radius, valid, rng):
                     hit[t] = True
                     break
         lookahead_flags(r, hit, la, near)

@@ -10,7 +10,7 @@ and the objects between them, which at B = 1 cost several times the arithmetic.
 
 :func:`compiled_detections` is the formation transform's obstacle detection for the same
 baselines: the baseline's point and tangent (:func:`~.baseline_kernel.state_point`), the node
-(:func:`~.node_kernel.node_point`) and the box test (:func:`~.geometry.node_near_box`) at every
+and the box test (:func:`~.geometry.formation_node_near`) at every
 look-ahead sigma, in one loop that stores nothing between them, for the nodes that a broad
 phase (the baseline's speed bound, :func:`~.baseline_kernel.speed_bound`) leaves: a node that
 stays farther than the detection range from every box over the window is not evaluated there.
@@ -24,8 +24,7 @@ import numba
 import numpy as np
 
 from .baseline_kernel import POLYLINE, SINE, speed_bound, state_point
-from .geometry import lookahead_flags, node_near_box
-from .node_kernel import node_point
+from .geometry import formation_node_near, lookahead_flags
 from .path_kernel import _advance
 from .reference_kernel import _SERVED, _schedule
 from .score_kernel import ENV_TERMS, _accumulate, _step
@@ -209,10 +208,8 @@ def _detections_for(kind: int):
                     x = min(sigma[r, i] + t * step[r], end[r])
                     x0, y0, _, _, _, _, ang, _, _, _ = state_point(kind, x, e, sine, s0, p0, v0,
                                                                    cs, w, dv, theta)
-                    q = node_point(math.cos(ang), math.sin(ang), 0.0, 0.0, 0.0, 0.0,
-                                   a * off[r, i, 0], a * off[r, i, 1], 0.0, 0.0, 0.0, 0.0, x0, y0,
-                                   0.0, 0.0, 0.0, 0.0)
-                    if node_near_box(q[0], q[1], r, centre, half, yaw, radius, valid, rng):
+                    if formation_node_near(ang, x0, y0, a * off[r, i, 0], a * off[r, i, 1], r,
+                                           centre, half, yaw, radius, valid, rng):
                         hit[t] = True
                         break
             lookahead_flags(r, hit, la, near)
