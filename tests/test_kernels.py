@@ -382,6 +382,7 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
 
     import nmm_envs
     from nmm_envs.task.outcome import Deferred
+    from nmm_envs.task.transport import _served_refs
 
     env = nmm_envs.make_env("example_a", num_envs=4)
     env.reset(seed=1)
@@ -389,7 +390,8 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
     for _ in range(20):
         env.step(rng.uniform(-1, 1, (4, 3, 4)))
     task = env.core.task
-    lazy, *_ = task._references(slice(None))
+    made, *_ = task._references(slice(None))  # compiled baselines: the unbuilt references
+    lazy = _served_refs(*made)
     clone = pickle.loads(pickle.dumps(lazy))
     monkeypatch.setattr(task.baselines, "compiled", lambda rows=slice(None): None)
     eager, *_ = task._references(slice(None))
