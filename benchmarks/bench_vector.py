@@ -62,24 +62,24 @@ def bytes_per_env(kind: str, B: int) -> float:
     return size / B
 
 
-def reset_cost(env, repeats: int = 5) -> tuple[float, int]:
-    """(seconds to auto-reset one env, its episode length in steps) of a built batch: the
-    median of ``repeats`` single-env resets with the observation after them, as the auto-reset
-    does (a procedural reset draws a new instance), and the episode's ``max_cycles`` (where
-    random actions end it)."""
+def reset_cost(env, repeats: int = 5) -> tuple[float, int, int]:
+    """(seconds to auto-reset one env, its episode length in steps, its agents) of a built
+    batch: the median of ``repeats`` single-env resets with the observation after them, as the
+    auto-reset does (a procedural reset draws a new instance), and the episode's
+    ``max_cycles`` (where random actions end it)."""
     times = []
     for r in range(repeats):
         start = time.perf_counter()
         env.core.reset_envs([r % env.num_envs])
         env.core.observe()
         times.append(time.perf_counter() - start)
-    return statistics.median(times), int(env.core.max_cycles[0])
+    return statistics.median(times), int(env.core.max_cycles[0]), env.n_agents
 
 
-def steady_state(speed: float, kind: str, n_agents: int, cost: tuple[float, int]) -> float:
+def steady_state(speed: float, cost: tuple[float, int, int]) -> float:
     """Agent-steps/s with every env auto-resetting once per episode (``cost`` from
     :func:`reset_cost`): ``1 / (1 / speed + reset_s / (length n))``."""
-    reset_s, length = cost
+    reset_s, length, n_agents = cost
     return 1.0 / (1.0 / speed + reset_s / (length * n_agents))
 
 
@@ -143,7 +143,8 @@ def _has_vmas() -> bool:
     return True
 
 
-def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int) -> dict:
+def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int
+               ) -> tuple[dict, dict]:
     """Agent-steps/s of every kind (and VMAS when installed) at batch size B: ``runs`` rounds,
     each timing one window of ``seconds`` per env in turn, so that all of them share the
     machine's state at that moment (medians over the rounds); and our kinds' reset costs at B
@@ -212,18 +213,16 @@ def main(argv=None) -> None:
         costs.update({(kind, B): c for kind, c in cost.items()})
         for kind, v in speeds.items():
             rows.append((kind, B, v, None if kind == "vmas" else bytes_per_env(kind, B)))
-    agents = {k: 3 if k == "example_a" else int(k.split("_n")[1]) for k in args.kinds}
     print(f"\n{'env':<16}{'B':>6}{'agent-steps/s':>16}{'bytes/env':>12}{'vs VMAS':>10}"
           f"{'steady-state':>15}")
     vmas_at = {B: v for k, B, v, _ in rows if k == "vmas"}
     for kind, B, v, mem in rows:
         ratio = f"{v / vmas_at[B]:.2f}x" if B in vmas_at and kind != "vmas" else ""
         mem_s = f"{mem:,.0f}" if mem is not None else "-"
-        steady = (f"{steady_state(v, kind, agents[kind], costs[kind, B]):,.0f}"
-                  if (kind, B) in costs else "")
+        steady = f"{steady_state(v, costs[kind, B]):,.0f}" if (kind, B) in costs else ""
         print(f"{kind:<16}{B:>6}{v:>16,.0f}{mem_s:>12}{ratio:>10}{steady:>15}")
     print()
-    for (kind, B), (reset_s, length) in costs.items():
+    for (kind, B), (reset_s, length, _) in costs.items():
         print(f"{kind} B={B}: one env's auto-reset {1e3 * reset_s:.1f} ms, episodes of {length} "
               "steps (steady-state: every env resetting once per episode)")
     print()
