@@ -402,7 +402,7 @@ class BatchAgentVecEnv(VecEnv):
             self._lengths[e] = 0
         self._cut[index] = 0
         self.env.core.reset_envs(index)
-        return self.env.core.observe(), cut
+        return self.env.core.observe(index), cut
 
     def close(self) -> None:
         self.env.close()

@@ -484,6 +484,33 @@ def test_stepped_batch_two_link_readout_equals_the_numpy_readout():
     assert not w._intact.all()  # some grasps broke on the way
 
 
+def test_partial_resets_keep_joint_velocities_deferred_and_equal_to_a_fresh_readout():
+    """A partial reset splices the deferred joint_vel without computing it (it costs a numpy
+    pass over every env); once read, every state's joint_vel equals a fresh read-out of the
+    world as it was, and states handed out earlier keep theirs."""
+    w, rng = _world(B=7, seed=11)
+    cfg0 = w.config
+    states, fresh = [], []
+    for k in range(12):
+        u = rng.uniform(-1, 1, (2, 7, 3, 2))
+        states.append(w.step(u[0], u[1]))
+        fresh.append(readout_kernel.derive(w, slice(None))["joint_vel"]())
+        for idx in ([1, 5], [5], [0, 2, 6])[: k % 4]:  # 0 to 3 resets after a step
+            ee = GP + rng.normal(0, 0.02, (3, 2))
+            init = TeamInit(ee, ee + 0.5 * np.array([[0, 1], [-1, 0], [0, -1.0]]),
+                            rng.uniform(-3, 3, 3))
+            index = np.array(idx)
+            states.append(w.reset_envs(index, [replace(cfg0)] * len(idx), [init] * len(idx)))
+            index[:] = 3  # the caller's index array changing afterwards changes nothing
+            assert isinstance(w._out["joint_vel"], readout_kernel.Lazy)
+            assert "joint_vel" not in vars(states[-1])
+            fresh.append(readout_kernel.derive(w, slice(None))["joint_vel"]())
+        if k == 5:
+            states[-1].joint_vel  # noqa: B018 - one read in between
+    for st, ref in reversed(list(zip(states, fresh, strict=True))):
+        np.testing.assert_array_equal(st.joint_vel, ref)
+
+
 def test_padded_obstacles_set_many_equals_one_env_at_a_time():
     from nmm_envs.sim.ideal_contacts import PaddedObstacles
 

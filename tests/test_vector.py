@@ -180,6 +180,38 @@ def test_make_vec_vector_entry_point_for_every_central_id(env_id):
     env.close()
 
 
+@pytest.mark.parametrize("kwargs", [
+    dict(scenario="example_b"),
+    dict(scenario="procedural", neighbour_slots=3,
+         procedural_config=ProceduralConfig(n_robots=4, n_obstacles=(2, 4))),
+], ids=["example_b", "procedural_slots"])
+def test_observation_of_reset_rows_equals_a_full_rebuild(kwargs):
+    """After a partial reset the observation rebuilds only the reset envs' rows (in a copy):
+    equal to building every row, and the observation handed out before is left as it was."""
+    env = nmm_envs.make_env(num_envs=6, **kwargs)
+    env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    core = env.core
+    for index in ([2], [0, 5], [1, 3, 4], [2]):
+        for _ in range(3):
+            env.step(rng.uniform(-1.2, 1.2, (6, env.n_agents, 4)))
+        before = core.obs
+        kept = before.copy()
+        core.reset_envs(index)
+        rebuilt = core.observe(index)
+        full = core.observe()
+        assert rebuilt is not before and rebuilt.dtype == np.float32
+        np.testing.assert_array_equal(rebuilt, full)
+        np.testing.assert_array_equal(before, kept)
+        changed = np.any(rebuilt != kept, axis=(1, 2))
+        assert set(np.nonzero(changed)[0]) == set(index)  # only the reset envs' rows differ
+    assert core.task.obstacles.valid.any() or kwargs["scenario"] == "example_b"
+    with pytest.raises(ValueError, match="out must be a float32 array"):
+        core.layout.build_served(core.state, core.task.served(), core.task.obstacles,
+                                 core.task.adjacency, np.ones(6), rows=[0], out=None)
+    env.close()
+
+
 def test_neighbour_slots_make_the_observation_team_size_agnostic():
     sizes = set()
     for n in (2, 3, 5):

@@ -208,17 +208,22 @@ class TransportCore:
             self.state = self.world.reset_envs(index, configs, inits)
         self.task.reset_envs(index, scs if procedural else None)
 
-    def observe(self) -> np.ndarray:
-        """Observations (B, n, size), float32, of the current state."""
+    def observe(self, rows=None) -> np.ndarray:
+        """Observations (B, n, size), float32, of the current state (a new array).
+
+        ``rows`` (ints): only these envs changed since the last call (they were reset): the
+        result is a copy of the last observations with their rows rebuilt.
+        """
         task = self.task
         time_left = _time_left(self.cycles, float(task.T), self._duration)
+        out = None if rows is None else self.obs.copy()
         served = task.served()  # the references' arrays (compiled baselines), not built
         if served is None:
             self.obs = self.layout.build(self.state, task.references, task.obstacles,
-                                         task.adjacency, time_left)
+                                         task.adjacency, time_left, rows, out)
         else:
             self.obs = self.layout.build_served(self.state, served, task.obstacles,
-                                                task.adjacency, time_left)
+                                                task.adjacency, time_left, rows, out)
         return self.obs
 
     def step(self, raw: np.ndarray):

@@ -123,6 +123,7 @@ class ObservationLayout:
         self.size = start
         self._starts = np.array([self.slices[name].start for name, _ in self.fields],
                                 dtype=np.int64)  # field order, read by _fill
+        self._every_rows = np.zeros(0, dtype=np.int64)
 
     def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Split one observation (size,) or a batch (..., size) into named, shaped views."""
@@ -135,7 +136,8 @@ class ObservationLayout:
         }
 
     def build(self, s: BatchState, refs: References, obstacles: PaddedObstacles,
-              adjacency: np.ndarray, time_left: np.ndarray) -> np.ndarray:
+              adjacency: np.ndarray, time_left: np.ndarray, rows=None,
+              out=None) -> np.ndarray:
         """Observations of all agents of B envs, shape (B, n, size), float32.
 
         Parameters
@@ -147,29 +149,42 @@ class ObservationLayout:
             Every env's obstacles (padded).
         adjacency : ndarray (B, n, n) of bool
         time_left : ndarray (B,)
+        rows, out : ndarray (R,) of int and ndarray (B, n, size) of float32, optional
+            Write only the envs ``rows`` into ``out`` (a copy of the last observation: an env's
+            observation depends on its own state only) and return it. Default: every env, into
+            a new array.
         """
-        out, own, nb, tail = self._inputs(s, adjacency)
+        out, rows, own, nb, tail = self._inputs(s, adjacency, rows, out)
         e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
-        _fill(out, self._starts, *own, _f64(e.pos), _f64(e.vel), _f64(e.acc), _f64(ep.pos),
+        _fill(out, rows, self._starts, *own, _f64(e.pos), _f64(e.vel), _f64(e.acc), _f64(ep.pos),
               _f64(ep.vel), _f64(b.pos), _f64(b.vel), _f64(b.acc), _f64(bp.pos), _f64(bp.vel),
               _f64(refs.sigma_ee), _f64(refs.sigma_base), _f64(refs.scale), _f64(time_left),
               *nb, *tail)
-        return self._obstacles(out, s, obstacles)
+        return self._obstacles(out, rows, s, obstacles)
 
     def build_served(self, s: BatchState, served: tuple, obstacles: PaddedObstacles,
-                     adjacency: np.ndarray, time_left: np.ndarray) -> np.ndarray:
+                     adjacency: np.ndarray, time_left: np.ndarray, rows=None,
+                     out=None) -> np.ndarray:
         """:meth:`build` from the arrays of the task's references ``(nodes, sigma, scale)``
         (:meth:`~nmm_envs.task.transport.TransportTask.served`) instead of its
-        :class:`References`: the same observations, without building the references."""
-        out, own, nb, tail = self._inputs(s, adjacency)
+        :class:`References`: the same observations, without building the references (``rows``,
+        ``out``: as there)."""
+        out, rows, own, nb, tail = self._inputs(s, adjacency, rows, out)
         nodes, sigma, scale = served
-        _fill_served(out, self._starts, *own, nodes, sigma, scale, time_left, *nb, *tail)
-        return self._obstacles(out, s, obstacles)
+        _fill_served(out, rows, self._starts, *own, nodes, sigma, scale, time_left, *nb, *tail)
+        return self._obstacles(out, rows, s, obstacles)
 
-    def _inputs(self, s: BatchState, adjacency: np.ndarray):
-        """The output array and the state's and the neighbour slots' arguments of ``_fill``."""
+    def _inputs(self, s: BatchState, adjacency: np.ndarray, rows, out):
+        """The output array, the rows to fill and the state's and the neighbour slots'
+        arguments of ``_fill``."""
         B, n = s.ee_pos.shape[:2]
-        out = np.empty((B, n, self.size), dtype=np.float32)  # values are rounded once, here
+        if rows is None:
+            out = np.empty((B, n, self.size), dtype=np.float32)  # values are rounded once, here
+            rows = self._every(B)
+        else:
+            rows = np.asarray(rows, dtype=np.int64)
+            if out is None or out.shape != (B, n, self.size) or out.dtype != np.float32:
+                raise ValueError(f"out must be a float32 array ({B}, {n}, {self.size}) with rows")
         if n > 1 and self.neighbour_rows and self.neighbour_slots is None:
             # every other robot in index order: the kernel reads the graph itself
             idx, mask, by_graph = self._others[None], adjacency, True  # (1, n, n-1), (B, n, n)
@@ -185,12 +200,18 @@ class ObservationLayout:
                _NO_DIRECTION if hd is None else hd, hd is not None, s.arm_angles)
         nb = (_f64(idx, dtype=np.int64), np.asarray(mask), by_graph)
         tail = (s.object_pose, s.object_vel, s.internal_force, s.grasp_force, s.grasp_intact)
-        return out, own, nb, tail
+        return out, rows, own, nb, tail
 
-    def _obstacles(self, out: np.ndarray, s: BatchState, obstacles: PaddedObstacles):
-        """``out`` with the obstacle slots filled (they start empty)."""
+    def _every(self, B: int) -> np.ndarray:
+        """0 .. B - 1 (kept: every full build passes it)."""
+        if len(self._every_rows) != B:
+            self._every_rows = np.arange(B, dtype=np.int64)
+        return self._every_rows
+
+    def _obstacles(self, out: np.ndarray, rows, s: BatchState, obstacles: PaddedObstacles):
+        """``out`` with the obstacle slots of the envs ``rows`` filled (they start empty)."""
         if self.K and obstacles.K and obstacles.valid.any():
-            _obstacle_slots(out, self.slices["obstacles"].start, self.K, _f64(s.base_pos),
+            _obstacle_slots(out, rows, self.slices["obstacles"].start, self.K, _f64(s.base_pos),
                             _f64(obstacles.centre), _f64(obstacles.half), _f64(obstacles.yaw),
                             _f64(obstacles.valid, dtype=np.bool_))
         return out
@@ -221,15 +242,16 @@ def _f64(a, dtype=np.float64):  # strided views pass as they are (no copies)
 
 
 @numba.njit(nogil=True)
-def _obstacle_slots(out, start, k, points, centre, half, yaw, valid
+def _obstacle_slots(out, rows, start, k, points, centre, half, yaw, valid
                     ):  # pragma: no cover - compiled
-    """The ``obstacles`` field of ``out`` (B, n, size) at ``start``: each point's k nearest valid
-    boxes (signed distance, ties by index), as mask, closest point minus the point, distance;
-    empty slots stay zero."""
-    B, n, K = points.shape[0], points.shape[1], centre.shape[1]
+    """The ``obstacles`` field of ``out`` (B, n, size) at ``start`` for the envs ``rows``: each
+    point's k nearest valid boxes (signed distance, ties by index), as mask, closest point minus
+    the point, distance; empty slots stay zero."""
+    n, K = points.shape[1], centre.shape[1]
     dist = np.empty(K)
     taken = np.empty(K, dtype=np.bool_)
-    for b in range(B):
+    for r in range(rows.shape[0]):
+        b = rows[r]
         for i in range(n):
             px, py = points[b, i, 0], points[b, i, 1]
             for j in range(K):
@@ -266,19 +288,21 @@ def _preview_rows(out, e, i, at, src, x0, y0):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True)
-def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm, e_pos,
+def _fill(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm, e_pos,
           e_vel, e_acc, ep_pos, ep_vel, b_pos, b_vel, b_acc, bp_pos, bp_vel, sig_ee, sig_base,
           scale, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force,
           intact):  # pragma: no cover - compiled
-    """Every field into ``out`` (B, n, size), ``obstacles`` as empty slots (zeros); ``starts``
+    """Every field of the envs ``rows`` into ``out`` (B, n, size), ``obstacles`` as empty slots
+    (zeros); ``starts``
     in field order; ``hdir`` (B, n, 2) holds the headings' cos and sin if ``has_dir``.
     ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and ``nb_mask`` the graph
     (B, n, n); otherwise both are per env and slot (B, n, M); a mask is 1/0 (float) or bool."""
-    B, n = ee_pos.shape[0], ee_pos.shape[1]
+    n = ee_pos.shape[1]
     k, M = arm.shape[2], nb_idx.shape[2]
     (o_ee, o_eev, o_b, o_bv, o_h, o_arm, o_erp, o_erv, o_era, o_brp, o_brv, o_bra, o_sig,
      o_sc, o_tl, o_nb, o_ob, o_obj, o_gr) = starts
-    for e in range(B):
+    for r in range(rows.shape[0]):
+        e = rows[r]
         yaw = obj_pose[e, 2]
         cy, sy = math.cos(yaw), math.sin(yaw)
         for i in range(n):
@@ -339,12 +363,12 @@ def _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_di
 
 
 @numba.njit(nogil=True)
-def _fill_served(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
+def _fill_served(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
                  nodes, sigma, scale, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel,
                  internal, grasp_force, intact):  # pragma: no cover - compiled
     """:func:`_fill` with the references read from a served pass: ``nodes`` (4, B, 2, H + 1,
     n, 2), ``sigma`` (B, 2, n) and ``scale`` (B,)."""
-    _fill(out, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
+    _fill(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir, arm,
           nodes[0, :, 0, 0], nodes[1, :, 0, 0], nodes[2, :, 0, 0], nodes[0, :, 0, 1:],
           nodes[1, :, 0, 1:], nodes[0, :, 1, 0], nodes[1, :, 1, 0], nodes[2, :, 1, 0],
           nodes[0, :, 1, 1:], nodes[1, :, 1, 1:], sigma[:, 0], sigma[:, 1], scale,

@@ -179,7 +179,7 @@ class BatchTransportEnv:
                 summary[key] = col
             infos["episode_summary"], infos["_episode_summary"] = summary, done
             core.reset_envs(index)
-            obs = core.observe()
+            obs = core.observe(index)
         return obs, outcome.rewards, terminated, truncated, infos
 
     def render(self):

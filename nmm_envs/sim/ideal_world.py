@@ -375,9 +375,12 @@ class BatchIdealWorld:
         self._closed = True
 
 
-def _set_rows(arr, rows, value) -> np.ndarray:
-    arr = arr() if isinstance(arr, Lazy) else arr
-    value = value() if isinstance(value, Lazy) else value
+def _set_rows(arr, rows, value):
+    """``arr`` with the rows ``rows`` replaced by ``value``: an array, or a :class:`Lazy`
+    splice where either side is deferred (it stays unevaluated until the field is read)."""
+    if isinstance(arr, Lazy) or isinstance(value, Lazy):
+        rows = np.array(rows)  # (the caller's index may change after this)
+        return Lazy(lambda: _set_rows(arr(), rows, value()))
     out = arr.copy()
     out[rows] = value
     return out

@@ -39,13 +39,16 @@ __all__ = ["Lazy", "derive", "two_link_readout"]
 
 
 class Lazy:
-    """An array computed on first use (``BatchState`` evaluates it when the field is read)."""
+    """An array computed on first use (``BatchState`` evaluates it when the field is read),
+    once: later calls return the same array."""
 
     def __init__(self, fn):
-        self.fn = fn
+        self.fn, self._value = fn, None
 
     def __call__(self) -> np.ndarray:
-        return self.fn()
+        if self._value is None:
+            self._value, self.fn = self.fn(), None  # (drops what the computation held)
+        return self._value
 
 
 def derive(w, rows) -> dict:
