@@ -113,6 +113,45 @@ def test_stacked_batch_evaluation_equals_each_env_alone():
             [items[b].position(s[b]) for b in range(4)]))
 
 
+def test_setting_some_envs_baselines_equals_a_fresh_batch():
+    """A procedural auto-reset replaces a few envs' baselines: the stacked parameters are then
+    written for those rows only (in copies; a polyline with more corners than the padding
+    rebuilds them), evaluating bitwise like a batch built from the new baselines, with the
+    parameters handed out before unchanged."""
+    from nmm_envs.task.baseline import PolylineBaseline, SineBaseline
+    from nmm_envs.task.baseline_batch import BaselineBatch
+
+    rng = np.random.default_rng(8)
+
+    def poly(k):
+        return PolylineBaseline(np.cumsum(rng.uniform(0.5, 2.0, (k, 2)), axis=0), speed=0.3,
+                                blend_length=0.4)
+
+    def sine():
+        return SineBaseline(rng.normal(size=2), rng.normal(size=2) + 1.0, rng.normal(size=2),
+                            rng.uniform(1, 5, 2))
+
+    s = rng.uniform(-2.0, 40.0, (5, 3, 4))
+    for make, counts in ((poly, ([4, 2], [3], [7, 5], [2, 2, 2])), (sine, ([1, 1], [1]))):
+        items = [make(k) for k in (5, 3, 4, 6, 2)] if make is poly else [sine() for _ in range(5)]
+        batch = BaselineBatch(items)
+        for ks in counts:
+            index = rng.choice(5, len(ks), replace=False)
+            new = [make(k) for k in ks] if make is poly else [sine() for _ in ks]
+            before = batch.compiled()[2]
+            kept = {key: v.copy() for key, v in before.items()}
+            batch.set(index, new)
+            for b, bl in zip(index, new, strict=True):
+                items[b] = bl
+            fresh = BaselineBatch(items)
+            got, want = batch.evaluate(s), fresh.evaluate(s)
+            for f in ("pos", "d1", "d2", "phi", "dphi", "ddphi"):
+                np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
+            for key, v in kept.items():
+                np.testing.assert_array_equal(before[key], v, err_msg=key)
+            assert [batch[b] for b in range(5)] == items and batch.mode == "stacked"
+
+
 def test_preview_nodes_equal_compose_nodes():
     from nmm_envs.task.baseline import example_b_baseline
     from nmm_envs.task.node_kernel import preview_nodes

@@ -47,9 +47,32 @@ class BaselineBatch:
 
     def set(self, index, baselines) -> None:
         """Replace the baselines of the envs ``index`` (auto-reset of procedural envs)."""
-        for b, bl in zip(np.atleast_1d(index), baselines, strict=True):
+        index, baselines = np.atleast_1d(np.asarray(index, dtype=np.int64)), list(baselines)
+        for b, bl in zip(index, baselines, strict=True):
             self._items[int(b)] = bl
-        self._rebuild()
+        if not (self._mode == "stacked" and self._set_rows(index, baselines)):
+            self._rebuild()
+
+    def _set_rows(self, index: np.ndarray, baselines: list) -> bool:
+        """Write the stacked parameters of the envs ``index`` only (in copies: arrays handed
+        out before never change); False where the parameter set must be rebuilt (another
+        kind, or a polyline with more corners than the padding holds)."""
+        kind = self._kind
+        if not all(getattr(b, "kernel_kind", None) == kind for b in baselines):
+            return False
+        parts = [b.kernel_params() for b in baselines]
+        params = {key: value.copy() for key, value in self._params.items()}
+        if kind == SINE:
+            params["sine"][index] = np.concatenate([p["sine"] for p in parts])
+            self._params = params
+            return True
+        C = params["corners"].shape[1]
+        if any(p["corners"].shape[1] > C for p in parts):
+            return False
+        for b, p in zip(index, parts, strict=True):
+            _put_polyline(params, b, p)
+        self._params = params
+        return True
 
     @property
     def mode(self) -> str:
@@ -78,17 +101,11 @@ class BaselineBatch:
         assert kind == POLYLINE
         parts = [b.kernel_params() for b in items]
         C = max(p["corners"].shape[1] for p in parts)
-        out = dict(s0=np.concatenate([p["s0"] for p in parts]),
-                   p0=np.concatenate([p["p0"] for p in parts]),
-                   v0=np.concatenate([p["v0"] for p in parts]),
-                   corners=np.full((B, C), _PAD_KNOT), widths=np.ones((B, C)),
-                   dv=np.zeros((B, C, 2)), theta=np.zeros((B, C + 1)))
+        out = dict(s0=np.zeros(B), p0=np.zeros((B, 2)), v0=np.zeros((B, 2)),
+                   corners=np.empty((B, C)), widths=np.empty((B, C)),
+                   dv=np.empty((B, C, 2)), theta=np.empty((B, C + 1)))
         for i, p in enumerate(parts):
-            c = p["corners"].shape[1]
-            out["corners"][i, :c], out["widths"][i, :c] = p["corners"][0], p["widths"][0]
-            out["dv"][i, :c] = p["dv"][0]
-            out["theta"][i, : c + 1] = p["theta"][0]
-            out["theta"][i, c + 1 :] = p["theta"][0, -1]
+            _put_polyline(out, i, p)
         self._params = out
 
     def compiled(self, rows=slice(None)):
@@ -127,6 +144,17 @@ class BaselineBatch:
             return self._items[0].evaluate(s)
         parts = [self._items[b].evaluate(s[i]) for i, b in enumerate(envs)]
         return BaselineState(*(np.stack([getattr(p, f) for p in parts]) for f in _FIELDS))
+
+
+def _put_polyline(out: dict, i: int, p: dict) -> None:
+    """Row ``i`` of the padded polyline parameters ``out`` from one baseline's ``p``: its
+    corners, then padding corners (never reached, no velocity change, the last direction)."""
+    c = p["corners"].shape[1]
+    out["s0"][i], out["p0"][i], out["v0"][i] = p["s0"][0], p["p0"][0], p["v0"][0]
+    out["corners"][i, :c], out["corners"][i, c:] = p["corners"][0], _PAD_KNOT
+    out["widths"][i, :c], out["widths"][i, c:] = p["widths"][0], 1.0
+    out["dv"][i, :c], out["dv"][i, c:] = p["dv"][0], 0.0
+    out["theta"][i, : c + 1], out["theta"][i, c + 1 :] = p["theta"][0], p["theta"][0, -1]
 
 
 _FIELDS = ("sigma", "pos", "d1", "d2", "phi", "dphi", "ddphi")

@@ -379,8 +379,9 @@ def detections_from_positions(pts: np.ndarray, boxes: Boxes, detection_range: fl
     steps k .. k + horizon + lookahead_steps - 1; for callers that have evaluated them already.
     """
     hit = np.any(points_near_boxes(pts, boxes, detection_range), axis=-1)  # (m,)
-    w = lookahead_steps + 1
-    return np.array([hit[j:j + w].any() for j in range(horizon)])
+    hits_before = np.concatenate([[0], np.cumsum(hit)])  # hits in steps 0 .. j - 1
+    w = lookahead_steps + 1  # flag j: any hit in steps j .. j + lookahead_steps
+    return hits_before[w:w + horizon] - hits_before[:horizon] > 0
 
 
 def detect_obstacles(structure: FormationLike, sigma, boxes: Boxes, detection_range: float,

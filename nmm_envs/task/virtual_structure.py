@@ -363,8 +363,8 @@ class FormationTransform:
             Forward rates on each interval, 1/s.
         """
         counts = [self.count if count is None else int(count)]
-        for flag in np.asarray(near, dtype=bool).ravel():
-            counts.append(self.next_count(bool(flag), counts[-1]))
+        for flag in np.asarray(near, dtype=bool).ravel().tolist():
+            counts.append(self.next_count(flag, counts[-1]))
         counts = np.array(counts)
         scales = self.scale_at(counts)
         return counts, scales, np.diff(scales, axis=0) / _check_T(T)
