@@ -60,6 +60,18 @@ def test_same_seed_same_scenario_and_different_seeds_differ():
     assert not _same(sample_scenario(rng), sample_scenario(rng))
 
 
+def test_sign_draws_are_choice_draws():
+    """The generator's +-1 draws equal ``rng.choice([-1.0, 1.0], size)``'s, values and the
+    generator's state after them (seeded scenarios stay the same scenarios)."""
+    from nmm_envs.task.procedural import _signs
+
+    for seed in range(300):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        for size in (None, 1, 4, None):
+            np.testing.assert_array_equal(_signs(a, size), b.choice([-1.0, 1.0], size))
+        assert a.bit_generator.state == b.bit_generator.state
+
+
 def test_variety_across_seeds():
     scs = [procedural(s) for s in range(30)]
     assert len({sc.n_robots for sc in scs}) >= 5

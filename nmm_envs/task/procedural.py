@@ -367,12 +367,22 @@ def _sample_path(rng, cfg: ProceduralConfig):
     k = int(rng.integers(cfg.n_segments[0], max(k_hi, cfg.n_segments[0]) + 1))
     w = rng.uniform(0.5, 1.5, k)  # uniform draws only: stable across numpy versions
     seg = cfg.min_segment_length + (length - k * cfg.min_segment_length) * w / w.sum()
-    turns = np.deg2rad(rng.uniform(*cfg.turn_deg, k - 1)) * rng.choice([-1.0, 1.0], k - 1)
+    turns = np.deg2rad(rng.uniform(*cfg.turn_deg, k - 1)) * _signs(rng, k - 1)
     heads = rng.uniform(*cfg.start_heading) + np.concatenate([[0.0], np.cumsum(turns)])
     dirs = np.stack([np.cos(heads), np.sin(heads)], axis=-1)
     verts = np.concatenate([np.zeros((1, 2)), np.cumsum(seg[:, None] * dirs, axis=0)])
     speed = rng.uniform(*cfg.speed)
     return PolylineBaseline(verts, speed, cfg.blend_length), verts, dirs, seg
+
+
+_SIGNS = np.array([-1.0, 1.0])
+
+
+def _signs(rng, size=None):
+    """-1 or 1 with equal odds (``size`` of them, or one): the draw of ``rng.choice([-1.0,
+    1.0], size)``, values and generator state alike (it draws ``rng.integers(2, size)``),
+    without choice's overhead (~20 us a call; the obstacle placement makes many)."""
+    return _SIGNS[rng.integers(2, size=size)]
 
 
 def _place_obstacles(rng, cfg, k, path, base, shrink, sweep):
@@ -384,7 +394,7 @@ def _place_obstacles(rng, cfg, k, path, base, shrink, sweep):
     for _ in range(k):
         for _ in range(cfg.max_tries):
             j = int(rng.integers(len(seg)))
-            side = rng.choice([-1.0, 1.0])
+            side = float(_signs(rng))
             ymax = np.max(side * base[:, 1])
             e_lo = shrink * ymax + max(_FH[1] + cfg.clear_margin, BASE_RADIUS + 1e-3)
             e_hi = ymax + _FH[1] - cfg.touch_margin
