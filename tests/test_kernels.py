@@ -509,6 +509,9 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
             a = rng.uniform(-1, 1, (4, envs[0].core.n, 4)) * (k > 0)
             _assert_same(*(env.step(a) for env in envs))
             assert envs[1].core.task.references is not None  # built at every step
+        held = envs[1].core.task.references  # handed out before the reset: never changes
+        kept = {(part, f): getattr(getattr(held, part), f).copy()
+                for part in ("ee", "base", "ee_preview", "base_preview") for f in ("pos", "vel")}
         for env in envs:
             env.core.reset_envs(rows)
         assert envs[0].core.task._refs is None  # unbuilt across the reset
@@ -523,6 +526,8 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
                                               err_msg=f"{k} {part}.{f}")
         np.testing.assert_array_equal(ref0.scale, ref1.scale)
         np.testing.assert_array_equal(ref0.sigma_ee, ref1.sigma_ee)
+        for (part, f), v in kept.items():
+            np.testing.assert_array_equal(getattr(getattr(held, part), f), v)
     for env in envs:
         env.close()
 

@@ -21,6 +21,7 @@ from nmm_envs.sim.geometry2d import (
     capsules_overlap_rects,
     point_rect_distance,
     rect_gap,
+    rect_gaps,
     rects_overlap,
     segment_rect_distance,
 )
@@ -293,6 +294,14 @@ def test_compiled_geometry_equals_the_numpy_formulas():
     assert pairs.shape == (7, 9)
     assert pairs[3, 5] == pytest.approx(rect_gap(c1[3], y1[3], h1[3], c2[5], y2[5], h2[5]))
     assert isinstance(rect_gap([0, 0], 0.0, [1, 1], [3, 0], 0.0, [1, 1]), float)
+    # every rectangle of a set to every one of another: rect_gap's values, bitwise
+    grid = rect_gaps(c1[:60].reshape(5, 12, 2), y1[:60].reshape(5, 12), h1[0], c2[:4], y2[:4],
+                     h2[:4])
+    np.testing.assert_array_equal(grid, rect_gap(c1[:60].reshape(5, 12, 1, 2),
+                                                 y1[:60].reshape(5, 12, 1), h1[0], c2[:4], y2[:4],
+                                                 h2[:4]))
+    assert rect_gaps(c1[:3], y1[:3], h1[:3], np.zeros((0, 2)), [], np.zeros((0, 2))).shape == (
+        3, 0)
     assert not rects_overlap([0, 0], [1, 1], 0.0, [2, 0], [1, 1], 0.0)
     a, b = rng.uniform(-2, 2, (n, 2)), rng.uniform(-2, 2, (n, 2))
     b[:20] = a[:20]

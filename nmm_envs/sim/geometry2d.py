@@ -5,7 +5,7 @@ read-out comes from these exact planar tests:
 
 * :func:`rect_gap` / :func:`rects_overlap`: separating-axis gap and test of two oriented
   rectangles (the bases' footprints, the object, the obstacles; the procedural generator's
-  clearances);
+  clearances), and :func:`rect_gaps`, every rectangle of one set to every one of another;
 * :func:`capsules_overlap_rects`: whether a capsule (a segment swept by a disc: an arm link, or
   the EE sphere as a zero-length segment) overlaps an oriented rectangle, from the exact
   segment-to-rectangle distance;
@@ -37,6 +37,7 @@ __all__ = [
     "point_rect_distance",
     "rect_corners",
     "rect_gap",
+    "rect_gaps",
     "rects_overlap",
     "segment_rect_distance",
 ]
@@ -109,6 +110,30 @@ def rect_gap(center1, yaw1, half1, center2, yaw2, half2) -> np.ndarray:
     _rect_gap_kernel(_points(center1, lead), _values(yaw1, lead), _points(half1, lead),
                      _points(center2, lead), _values(yaw2, lead), _points(half2, lead), out)
     return _result(out, lead)
+
+
+def rect_gaps(center1, yaw1, half1, center2, yaw2, half2) -> np.ndarray:
+    """The :func:`rect_gap` of every rectangle of a set to every one of another, (..., K).
+
+    Equal to ``rect_gap(center1[..., None, :], yaw1[..., None], half1[..., None, :], center2,
+    yaw2, half2)`` (the same arithmetic per pair), without broadcasting every argument to
+    (..., K) first.
+
+    Parameters
+    ----------
+    center1, yaw1, half1 : array (..., 2), (...,), (..., 2)
+        The first set (any leading shape; ``half1`` may be one (2,) for all), m, rad, m.
+    center2, yaw2, half2 : array (K, 2), (K,), (K, 2)
+        The second set.
+    """
+    c1 = np.asarray(center1, dtype=float)
+    lead = c1.shape[:-1]
+    c2 = np.ascontiguousarray(center2, dtype=float).reshape(-1, 2)
+    K = c2.shape[0]
+    out = np.empty((math.prod(lead), K))
+    _rect_gaps_kernel(_points(c1, lead), _values(yaw1, lead), _points(half1, lead), c2,
+                      _values(yaw2, (K,)), _points(half2, (K,)), out)
+    return out.reshape(lead + (K,))
 
 
 def rects_overlap(center1, half1, yaw1, center2, half2, yaw2) -> np.ndarray:
@@ -251,6 +276,19 @@ def _rect_gap_kernel(c1, y1, h1, c2, y2, h2, out):  # pragma: no cover - compile
         out[m] = rect_gap_one(c1[m, 0], c1[m, 1], math.cos(y1[m]), math.sin(y1[m]), h1[m, 0],
                               h1[m, 1], c2[m, 0], c2[m, 1], math.cos(y2[m]), math.sin(y2[m]),
                               h2[m, 0], h2[m, 1])
+
+
+@numba.njit(nogil=True)
+def _rect_gaps_kernel(c1, y1, h1, c2, y2, h2, out):  # pragma: no cover - compiled
+    K = c2.shape[0]
+    cos2, sin2 = np.empty(K), np.empty(K)
+    for j in range(K):
+        cos2[j], sin2[j] = math.cos(y2[j]), math.sin(y2[j])
+    for m in range(c1.shape[0]):
+        cos1, sin1 = math.cos(y1[m]), math.sin(y1[m])
+        for j in range(K):
+            out[m, j] = rect_gap_one(c1[m, 0], c1[m, 1], cos1, sin1, h1[m, 0], h1[m, 1],
+                                     c2[j, 0], c2[j, 1], cos2[j], sin2[j], h2[j, 0], h2[j, 1])
 
 
 @numba.njit(nogil=True)

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..sim.config import BoxObstacle, ObjectParams
-from ..sim.geometry2d import rect_gap
+from ..sim.geometry2d import rect_gap, rect_gaps
 from ..sim.robot import RobotParams
 from .baseline import Baseline, PolylineBaseline
 from .geometry import Boxes, predict_detections
@@ -241,8 +241,7 @@ def _measure(sweep, obstacles) -> dict:
                for o in obstacles]), np.array([o.yaw for o in obstacles]))
 
     def gap(c, y, h, axes):
-        return rect_gap(c[..., None, :], y[..., None], h, bx.centres, bx.yaw,
-                         bx.half_extents).min(axis=axes)
+        return rect_gaps(c, y, h, bx.centres, bx.yaw, bx.half_extents).min(axis=axes)
 
     return dict(path=bx.signed_distance(path).min(axis=0),
                 ee=bx.signed_distance(ee).min(axis=(0, 1)), object=gap(*obj, 0),
@@ -281,8 +280,7 @@ def _nominal_gap(sc: Scenario) -> np.ndarray:
     sig = sc.baseline.sigma_start + np.arange(steps) * T * sc.v_s
     _, c, y = _footprints(sc.baseline, sc.base_offsets, sig, scales)
     bx = sc.boxes
-    return rect_gap(c[..., None, :], y[..., None], _FH, bx.centres, bx.yaw,
-                     bx.half_extents).min(axis=(0, 1))
+    return rect_gaps(c, y, _FH, bx.centres, bx.yaw, bx.half_extents).min(axis=(0, 1))
 
 
 def clearances(scenario: Scenario, step: float = 0.05) -> Clearances:

@@ -287,8 +287,9 @@ class TransportTask:
         self._next_count[rows], self._tangent[rows] = following, tangent
         lazy = nodes is not None and self._nodes is not None
         if lazy:
-            self._nodes = self._nodes.copy()
-            self._nodes[:, rows] = nodes
+            if self._refs is not None:  # built references are views of the nodes: keep them
+                self._nodes = self._nodes.copy()
+            self._nodes[:, rows] = nodes  # (else nothing handed out holds them)
         else:
             self._nodes = None
         if lazy and self._pending is not None:  # the references stay unbuilt
@@ -328,7 +329,9 @@ class TransportTask:
         """``(nodes, sigma, scale)``: the arrays of the current references where the baselines
         are compiled (else None) -- nodes (4, B, 2, H + 1, n, 2) of both structures now and
         ahead (position, velocity, acceleration, dGamma/dsigma; the preview rows' positions
-        and velocities only), the path parameters (B, 2, n) and the formation scale (B,)."""
+        and velocities only), the path parameters (B, 2, n) and the formation scale (B,).
+        Read them before the next step or reset: a partial reset writes the reset envs' rows
+        of ``nodes`` in place while no built :attr:`references` hold views of them."""
         if self._nodes is None:
             return None
         return self._nodes, self._sigma, self._scale
