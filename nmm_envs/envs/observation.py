@@ -293,8 +293,8 @@ def _fill(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, 
           scale, time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force,
           intact):  # pragma: no cover - compiled
     """Every field of the envs ``rows`` into ``out`` (B, n, size), ``obstacles`` as empty slots
-    (zeros); ``starts``
-    in field order; ``hdir`` (B, n, 2) holds the headings' cos and sin if ``has_dir``.
+    (zeros); ``starts`` in field order; ``hdir`` (B, n, 2) holds the headings' cos and sin if
+    ``has_dir``.
     ``by_graph``: ``nb_idx`` (1, n, M) is every env's slot order and ``nb_mask`` the graph
     (B, n, n); otherwise both are per env and slot (B, n, M); a mask is 1/0 (float) or bool."""
     n = ee_pos.shape[1]
