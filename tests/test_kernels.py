@@ -421,7 +421,6 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
 
     import nmm_envs
     from nmm_envs.task.outcome import Deferred
-    from nmm_envs.task.transport import _served_refs
 
     env = nmm_envs.make_env("example_a", num_envs=4)
     env.reset(seed=1)
@@ -430,7 +429,7 @@ def test_deferred_preview_fields_equal_the_eager_references(monkeypatch):
         env.step(rng.uniform(-1, 1, (4, 3, 4)))
     task = env.core.task
     made, *_ = task._references(slice(None))  # compiled baselines: the unbuilt references
-    lazy = _served_refs(*made)
+    lazy = made.build()
     clone = pickle.loads(pickle.dumps(lazy))
     monkeypatch.setattr(task.baselines, "compiled", lambda rows=slice(None): None)
     eager, *_ = task._references(slice(None))
@@ -498,7 +497,6 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
     arrays spliced, the deferred preview pass's inputs taken from the task after it) equal the
     ones built before the reset and spliced, in every field, and so do the observations."""
     import nmm_envs
-    from nmm_envs.task.transport import _served_refs
 
     envs = [nmm_envs.make_env(family, num_envs=4, init_noise=0.02) for _ in range(2)]
     for env in envs:
@@ -518,7 +516,7 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
         assert envs[1].core.task._pending is None  # built, then spliced
         _assert_same(*(env.core.observe() for env in envs))
         # what the unbuilt ones become when read (built here as a copy: they stay unbuilt)
-        ref0, ref1 = _served_refs(*envs[0].core.task._pending), envs[1].core.task.references
+        ref0, ref1 = envs[0].core.task._pending.build(), envs[1].core.task.references
         for part in ("ee", "base", "ee_preview", "base_preview"):
             for f in ("sigma", "pos", "vel", "acc", "dpos_dsigma", "phi"):
                 np.testing.assert_array_equal(getattr(getattr(ref0, part), f),

@@ -3,15 +3,18 @@
 The data types and names of :mod:`nmm_envs.task.transport` (which re-exports them): the reward
 terms and their weights, the per-agent and shared step metrics, the episode summary's keys, the
 failure codes, the batched :class:`References` (whose preview is a :class:`PreviewState`, its
-fields read at the first access) and :class:`StepOutcome`.
+fields read at the first access), the references of a compiled served pass before they are built
+(:class:`UnbuiltReferences`) and :class:`StepOutcome`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 
+from .reference_kernel import served_references
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -153,6 +156,47 @@ class References:
     def env(self, b: int) -> References:
         """The references of env ``b`` (leading axis dropped)."""
         return _map(self, lambda a: a[b])
+
+
+class _FullPass:
+    """One step's served pass with every field of the preview (run when a deferred preview
+    field is first read; the inputs are the task's arrays of that step, which the task
+    replaces, never mutates)."""
+
+    def __init__(self, args: tuple):
+        self.args, self.result = args, None
+
+    def __call__(self):
+        if self.result is None:
+            self.result, self.args = served_references(*self.args), None
+        return self.result
+
+
+class UnbuiltReferences(NamedTuple):
+    """:class:`References` not built yet: a served pass with ``full=False``
+    (:func:`~.reference_kernel.served_references`) of compiled baselines, its inputs ``args``
+    (kept for the preview's other fields) and its outputs. :meth:`build` makes them."""
+
+    args: tuple
+    sig: np.ndarray  # (B, 2, H + 1, n)
+    phi: np.ndarray  # (B, 2, H + 1, n)
+    nodes: np.ndarray  # (4, B, 2, H + 1, n, 2)
+    scales: np.ndarray  # (B, H + 1)
+    sigma: np.ndarray  # (B, 2, n)
+
+    def build(self) -> References:
+        """The references (views of these arrays; the preview's other fields from the full
+        pass when first read)."""
+        sig, phi, nodes, scales, sigma = self.sig, self.phi, self.nodes, self.scales, self.sigma
+        full = _FullPass(self.args)
+        ee, base = (ReferenceState(sig[:, k, 0], nodes[0, :, k, 0], nodes[1, :, k, 0],
+                                   nodes[2, :, k, 0], nodes[3, :, k, 0], phi[:, k, 0])
+                    for k in (0, 1))
+        deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
+        ee_ahead, base_ahead = (PreviewState(d, nodes[0, :, k, 1:], nodes[1, :, k, 1:], d, d, d)
+                                for k, d in enumerate(deferred))
+        return References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
+                          sigma[:, 1].copy())
 
 
 def _map(obj, f):

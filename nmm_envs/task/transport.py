@@ -56,11 +56,10 @@ from .outcome import (
     REWARD_TERMS,
     SHARED_METRICS,
     SUMMARY_KEYS,
-    Deferred,
-    PreviewState,
     References,
     RewardWeights,
     StepOutcome,
+    UnbuiltReferences,
     _splice,
     with_scale_matrix,
 )
@@ -103,34 +102,6 @@ def _steps(m: int, step: np.ndarray) -> np.ndarray:
 
 def _ref_rows(ref: ReferenceState, index) -> ReferenceState:
     return ReferenceState(*(getattr(ref, f)[index] for f in _REFERENCE_FIELDS))
-
-
-class _FullPass:
-    """One step's served pass with every field of the preview (run when a deferred preview
-    field is first read; the inputs are the task's arrays of that step, which the task
-    replaces, never mutates)."""
-
-    def __init__(self, args: tuple):
-        self.args, self.result = args, None
-
-    def __call__(self):
-        if self.result is None:
-            self.result, self.args = served_references(*self.args), None
-        return self.result
-
-
-def _served_refs(args: tuple, sig, phi, nodes, scales, sigma) -> References:
-    """The :class:`References` of a served pass with ``full=False`` (its inputs ``args``; the
-    preview's other fields from the full pass when first read)."""
-    full = _FullPass(args)
-    ee, base = (ReferenceState(sig[:, k, 0], nodes[0, :, k, 0], nodes[1, :, k, 0],
-                               nodes[2, :, k, 0], nodes[3, :, k, 0], phi[:, k, 0])
-                for k in (0, 1))
-    deferred = [Deferred(full, k) for k in (0, 1)]  # each structure's, read at once
-    ee_ahead, base_ahead = (PreviewState(d, nodes[0, :, k, 1:], nodes[1, :, k, 1:], d, d, d)
-                            for k, d in enumerate(deferred))
-    return References(ee, base, ee_ahead, base_ahead, scales[:, 0], sigma[:, 0].copy(),
-                      sigma[:, 1].copy())
 
 
 class TransportTask:
@@ -281,7 +252,7 @@ class TransportTask:
             if nodes is None:
                 self._refs, self._pending, self._scale = made, None, made.scale
             else:  # built when first read
-                self._refs, self._pending, self._scale = None, made, made[4][:, 0]
+                self._refs, self._pending, self._scale = None, made, made.scales[:, 0]
             return
         self._next_count, self._tangent = self._next_count.copy(), self._tangent.copy()
         self._next_count[rows], self._tangent[rows] = following, tangent
@@ -294,35 +265,35 @@ class TransportTask:
             self._nodes = None
         if lazy and self._pending is not None:  # the references stay unbuilt
             self._pending = self._splice_pending(rows, made)
-            self._scale = self._pending[4][:, 0]
+            self._scale = self._pending.scales[:, 0]
             return
-        new = made if nodes is None else _served_refs(*made)
+        new = made if nodes is None else made.build()
         self._refs, self._pending = _splice(self.references, rows, new), None
         self._scale = self._refs.scale
 
-    def _splice_pending(self, rows, new: tuple) -> tuple:
+    def _splice_pending(self, rows, new: UnbuiltReferences) -> UnbuiltReferences:
         """The unbuilt references' arrays (``_pending``) with the envs ``rows`` replaced by
         ``new``'s (their served pass at the reset). The deferred pass's inputs are the task's
         arrays after the reset: the other envs' rows are the ones it had (every array is
         replaced at a reset, never mutated), and the pass is row by row."""
-        old_args, sig, phi, _, scales, _ = self._pending
-        new_args, new_sig, new_phi, _, new_scales, _ = new
+        old = self._pending
 
         def put(a, b):
             out = a.copy()
             out[rows] = b
             return out
 
-        scales = put(scales, new_scales)
+        scales = put(old.scales, new.scales)
         args = (*self.baselines.compiled(), self._sigma, self._nominal, self._sigma_end,
                 self._rate, self._v_s, self._ee_off, self._base_off, scales,
-                put(old_args[-1], new_args[-1]))
-        return args, put(sig, new_sig), put(phi, new_phi), self._nodes, scales, self._sigma
+                put(old.args[-1], new.args[-1]))  # the last argument: the scale rates
+        return UnbuiltReferences(args, put(old.sig, new.sig), put(old.phi, new.phi), self._nodes,
+                        scales, self._sigma)
 
     @property
     def references(self) -> References:
         if self._refs is None:
-            self._refs, self._pending = _served_refs(*self._pending), None
+            self._refs, self._pending = self._pending.build(), None
         return self._refs
 
     def served(self):
@@ -348,7 +319,7 @@ class TransportTask:
         """References now and H steps ahead, the transform's count at the next step, the
         current nodes' unit tangents (R, 2, n, 2) and, where the baselines are compiled, the
         served pass's nodes (else None), for ``rows``. Compiled baselines give the references
-        unbuilt: the arguments of :func:`_served_refs`."""
+        unbuilt (:class:`~.outcome.UnbuiltReferences`)."""
         H, T = self.horizon, self.T
         pick = _whole if rows is _ALL else (lambda a: a[rows])  # every env: no views
         sigma, v_s, end = pick(self._sigma), pick(self._v_s), pick(self._sigma_end)
@@ -367,7 +338,8 @@ class TransportTask:
             args = (*compiled, sigma, step, end, rate, v_s, ee_off, base_off, scales, rates)
             tangent = np.empty((R, 2, self.n, 2))  # the current nodes' (cos phi, sin phi)
             sig, phi, nodes = served_references(*args, full=False, tangent_out=tangent)
-            return (args, sig, phi, nodes, scales, sigma), following, tangent, nodes
+            made = UnbuiltReferences(args, sig, phi, nodes, scales, sigma)
+            return made, following, tangent, nodes
         sig = np.minimum(sigma[:, :, None, :] + _steps(H + 1, step)[:, None, :, None],
                          end[:, None, None, None])  # (R, 2, H + 1, n)
         b = self.baselines.evaluate(sig, rows)
@@ -436,7 +408,7 @@ class TransportTask:
         self.count = self._next_count  # up after a detection now, else down (eq. 26)
         self.steps = self.steps + 1
         made, self._next_count, self._tangent, self._nodes = self._references(_ALL)
-        self._refs = made if self._nodes is None else _served_refs(*made)
+        self._refs = made if self._nodes is None else made.build()
         self._pending, self._scale = None, self._refs.scale
         return self._score(new, self._refs, actions, clipped, max_cycles)
 
@@ -483,7 +455,7 @@ class TransportTask:
         self._scale = scales[:, 0]
         args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
                 self._base_off, scales, srates)
-        self._refs, self._pending = None, (args, sig, phi, nodes, scales, sigma)
+        self._refs, self._pending = None, UnbuiltReferences(args, sig, phi, nodes, scales, sigma)
         return self._outcome(*score[:-2], self._scale, *score[-2:], ended)
 
     def _score(self, s: BatchState, refs: References, actions, clipped,
