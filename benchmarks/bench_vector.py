@@ -62,7 +62,7 @@ def bytes_per_env(kind: str, B: int) -> float:
     return size / B
 
 
-def reset_cost(env, repeats: int = 5, seed: int = 0) -> tuple[float, int, int]:
+def reset_cost(env, repeats: int = 11, seed: int = 0) -> tuple[float, int, int]:
     """(seconds to auto-reset one env, its episode length in steps, its agents) of a built
     batch: the median of ``repeats`` single-env resets, each right after a step (untimed) and
     with the observation of the reset env after it, as the auto-reset does (a procedural reset
