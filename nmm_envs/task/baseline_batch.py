@@ -101,10 +101,10 @@ class BaselineBatch:
         assert kind == POLYLINE
         parts = [b.kernel_params() for b in items]
         C = max(p["corners"].shape[1] for p in parts)
-        out = dict(s0=np.zeros(B), p0=np.zeros((B, 2)), v0=np.zeros((B, 2)),
+        out = dict(s0=np.empty(B), p0=np.empty((B, 2)), v0=np.empty((B, 2)),
                    corners=np.empty((B, C)), widths=np.empty((B, C)),
                    dv=np.empty((B, C, 2)), theta=np.empty((B, C + 1)))
-        for i, p in enumerate(parts):
+        for i, p in enumerate(parts):  # every row written
             _put_polyline(out, i, p)
         self._params = out
 

@@ -284,11 +284,17 @@ class TransportTask:
             return out
 
         scales = put(old.scales, new.scales)
-        args = (*self.baselines.compiled(), self._sigma, self._nominal, self._sigma_end,
-                self._rate, self._v_s, self._ee_off, self._base_off, scales,
-                put(old.args[-1], new.args[-1]))  # the last argument: the scale rates
-        return UnbuiltReferences(args, put(old.sig, new.sig), put(old.phi, new.phi), self._nodes,
-                        scales, self._sigma)
+        rates = put(old.args[-1], new.args[-1])  # the last argument: the scale rates
+        args = self._deferred_args(self.baselines.compiled(), scales, rates)
+        return UnbuiltReferences(args, put(old.sig, new.sig), put(old.phi, new.phi),
+                                 self._nodes, scales, self._sigma)
+
+    def _deferred_args(self, compiled, scales, rates) -> tuple:
+        """The arguments of every env's served pass (:func:`served_references`, the deferred
+        preview fields' full pass) from the task's current arrays, the baselines' ``compiled``
+        parameters and the formation's ``scales`` and scale ``rates`` (B, H + 1)."""
+        return (*compiled, self._sigma, self._nominal, self._sigma_end, self._rate, self._v_s,
+                self._ee_off, self._base_off, scales, rates)
 
     @property
     def references(self) -> References:
@@ -453,8 +459,7 @@ class TransportTask:
         self._sigma, self._rate = sigma, rate
         self._next_count, self._tangent, self._nodes = following, tangent, nodes
         self._scale = scales[:, 0]
-        args = (kind, which, params, sigma, self._nominal, end, rate, self._v_s, self._ee_off,
-                self._base_off, scales, srates)
+        args = self._deferred_args(compiled, scales, srates)
         self._refs, self._pending = None, UnbuiltReferences(args, sig, phi, nodes, scales, sigma)
         return self._outcome(*score[:-2], self._scale, *score[-2:], ended)
 
