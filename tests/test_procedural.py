@@ -227,3 +227,69 @@ def test_sixteen_robot_teams_meet_the_guarantees_and_the_dmpc_delivers():
             obs, _, _, _, info = env.step(pol.act(obs))
     summary = info["nmm_0"]["episode_summary"]
     assert summary["delivered"] and summary["collision_steps"] == 0
+
+
+def test_compiled_rejection_tests_decide_as_the_minima_over_every_point():
+    """The sampler's compiled tests (early exit, far points skipped by a bound) decide exactly
+    as the minima of ``_measure`` / ``rect_gaps`` / the sampled arm distances over every point,
+    margins at the measured minima included (strict vs inclusive comparisons)."""
+    from nmm_envs.sim.config import BoxObstacle
+    from nmm_envs.sim.geometry2d import rect_gaps
+    from nmm_envs.task import clearance as cl
+    from nmm_envs.task import procedural as pr
+    from nmm_envs.task.procedural_kernel import (
+        arms_apart,
+        gaps_at_least,
+        obstacle_fits,
+        rects_clear,
+    )
+
+    rng = np.random.default_rng(5)
+    sc = procedural(3, n_robots=5)
+    shrink = sc.transform.a * (1 - sc.transform.b)
+    sweep = cl.path_sweep(sc.baseline, sc.ee_offsets, sc.base_offsets, shrink)
+    fit = cl.fit_arrays(sweep)
+    anchors = np.concatenate([fit[0], fit[6], fit[8]])  # path points, footprint centres
+    outcomes = set()
+    for _ in range(300):
+        centre = anchors[rng.integers(len(anchors))] + rng.normal(0.0, 0.5, 2)
+        half = np.exp(rng.uniform(np.log(0.003), np.log(0.6), 2))  # tiny boxes: tight bounds
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        ob = BoxObstacle(center=centre, half_extents=half, yaw=yaw)
+        m = {k: float(v[0]) for k, v in cl._measure(sweep, [ob]).items()}
+        # each margin at its measured minimum, a hair either side of it, or typical
+        pick = lambda v, typical: float(rng.choice(  # noqa: E731
+            [v, np.nextafter(v, np.inf), np.nextafter(v, -np.inf), typical]))
+        margins = (pick(m["path"], 0.3), pick(m["ee"], 0.3), pick(m["object"], 0.05),
+                   pick(m["shrunk_node"], BASE_RADIUS), pick(m["unshrunk_depth"], 0.02))
+        p, e, c, nd, t = margins
+        expected = not (m["path"] < p or m["ee"] < e or m["object"] < c or m["shrunk"] < c
+                        or m["shrunk_node"] < nd or m["unshrunk_depth"] < t)
+        box = (float(centre[0]), float(centre[1]), float(half[0]), float(half[1]), yaw)
+        assert obstacle_fits(box, *fit, margins) == expected
+        outcomes.add(expected)
+        # the gap to other boxes, against rect_gap's
+        others = rng.normal(centre, 1.0, (3, 2))
+        other_h, other_y = rng.uniform(0.05, 0.6, (3, 2)), rng.uniform(-3, 3, 3)
+        gaps = [float(rect_gap(centre, yaw, half, others[j], other_y[j], other_h[j]))
+                for j in range(3)]
+        limit = float(rng.choice([min(gaps), 0.2]))
+        packed = np.column_stack([others, other_h, other_y])
+        assert gaps_at_least(box, packed, limit) == (min(gaps) >= limit)
+        # footprints against boxes: every gap > 0
+        c_fp, y_fp = anchors[:40] + rng.normal(0.0, 0.3, (40, 2)), rng.uniform(-3, 3, 40)
+        clear = rect_gaps(c_fp, y_fp, cl.FOOTPRINT_HALF, others, other_y, other_h).min() > 0.0
+        assert rects_clear(c_fp, y_fp, cl.FOOTPRINT_HALF, others, other_h, other_y) == clear
+        outcomes.add(("clear", bool(clear)))
+    assert outcomes == {True, False, ("clear", True), ("clear", False)}
+    # a scenario the sampler accepted: its nominal run clears every obstacle
+    assert cl.nominal_run_clear(sc) and np.all(cl._nominal_gap(sc) > 0.0)
+    # arm segments: the sampled least distance over the 9 x 9 points of every pair
+    for _ in range(100):
+        n = int(rng.integers(2, 9))
+        ee, base = rng.normal(0.0, 0.6, (n, 2)), rng.normal(0.0, 0.9, (n, 2))
+        a = ee[:, None] + pr._SEG_T[:, None] * (base - ee)[:, None]  # (n, 9, 2)
+        d = np.linalg.norm(a[:, None, :, None] - a[None, :, None, :], axis=-1).min(axis=(2, 3))
+        least = float(d[np.triu_indices(n, 1)].min())
+        for limit in (least, np.nextafter(least, np.inf), 0.5):
+            assert arms_apart(ee, base, pr._SEG_T, limit) == (least >= limit)

@@ -41,28 +41,31 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..sim.config import BoxObstacle, ObjectParams
-from ..sim.geometry2d import rect_gap, rect_gaps
+from ..sim.config import BoxObstacle
 from ..sim.robot import RobotParams
-from .baseline import Baseline, PolylineBaseline
-from .geometry import Boxes, predict_detections
+from .baseline import PolylineBaseline
+from .clearance import (
+    BASE_RADIUS,
+    FOOTPRINT,
+    FOOTPRINT_HALF,
+    Clearances,
+    clearances,
+    fit_arrays,
+    nominal_run_clear,
+    path_sweep,
+)
+from .procedural_kernel import arms_apart, gaps_at_least, obstacle_fits
 from .scenario import GRAPHS, Scenario, TransformSpec
-from .virtual_structure import FormationTransform, VirtualStructure, reference_nodes
+from .virtual_structure import reference_nodes
 
 __all__ = ["BASE_RADIUS", "FOOTPRINT", "MAX_ROBOTS", "MAX_TURN_RATIO", "Clearances",
            "ProceduralConfig",
            "clearances", "procedural", "sample_scenario"]
 
-FOOTPRINT = (-0.41, 0.15, -0.30, 0.30)
-"""Base footprint around the look-ahead point, heading frame: x_min, x_max, y_min, y_max (m)."""
-BASE_RADIUS = 0.32
-"""Radius (m) of the disc around a base node that must also clear every obstacle when shrunk."""
 MAX_TURN_RATIO = 0.8
 """Bound on ``|curvature| * |base offset|``: every base node keeps >= 20% of the path speed."""
 MAX_ROBOTS = 16
 """Largest team of the family (the default range stays 2..8; ask for up to 16 explicitly)."""
-_FC = (FOOTPRINT[0] + FOOTPRINT[1]) / 2  # footprint centre ahead of the node
-_FH = np.array([(FOOTPRINT[1] - FOOTPRINT[0]) / 2, (FOOTPRINT[3] - FOOTPRINT[2]) / 2])
 
 
 def _pair(name, v, lo=None, hi=None, integer=False):
@@ -213,103 +216,8 @@ class ProceduralConfig:
             raise ValueError("ProceduralConfig.reach_margin leaves no reachable distance")
 
 
-# -- geometry -------------------------------------------------------------------------------
-def _footprints(baseline: Baseline, offsets, sigma, scale=1.0):
-    """Base nodes (G, n, 2), footprint centres (G, n, 2) and headings (G, n) at sigma (G,)."""
-    ref = reference_nodes(baseline, offsets, np.asarray(sigma)[:, None], scale=scale)
-    yaw = np.arctan2(ref.dpos_dsigma[..., 1], ref.dpos_dsigma[..., 0])
-    centre = ref.pos + _FC * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-    return ref.pos, centre, yaw
-
-
-def _sweep(baseline, ee_offsets, base_offsets, shrink, step=0.05):
-    """What an obstacle is checked against, on a sigma grid with ``step`` m spacing."""
-    lo, hi = baseline.sigma_start, baseline.sigma_end
-    v = np.linalg.norm(baseline.d1(np.linspace(lo, hi, 64)), axis=-1).max()
-    sig = np.linspace(lo, hi, int(math.ceil((hi - lo) * v / step)) + 1)
-    st, ob = baseline.evaluate(sig), ObjectParams(ee_offsets)
-    obj = reference_nodes(baseline, ob.box_center[None], sig[:, None]).pos[:, 0]
-    ee = reference_nodes(baseline, ee_offsets, sig[:, None]).pos
-    bases = [_footprints(baseline, base_offsets, sig, k) for k in (1.0, shrink)]
-    return st.pos, ee, (obj, st.phi, ob.box_half_extents), bases
-
-
-def _measure(sweep, obstacles) -> dict:
-    """Per-obstacle extremes (arrays (K,)) over the sweep, see :class:`Clearances`."""
-    path, ee, obj, ((_, c0, y0), (n1, c1, y1)) = sweep
-    bx = Boxes(np.array([o.center for o in obstacles]), np.array([o.half_extents
-               for o in obstacles]), np.array([o.yaw for o in obstacles]))
-
-    def gap(c, y, h, axes):
-        return rect_gaps(c, y, h, bx.centres, bx.yaw, bx.half_extents).min(axis=axes)
-
-    return dict(path=bx.signed_distance(path).min(axis=0),
-                ee=bx.signed_distance(ee).min(axis=(0, 1)), object=gap(*obj, 0),
-                shrunk=gap(c1, y1, _FH, (0, 1)),
-                shrunk_node=bx.signed_distance(n1).min(axis=(0, 1)),
-                unshrunk_depth=-gap(c0, y0, _FH, (0, 1)))
-
-
-@dataclass(frozen=True)
-class Clearances:
-    """Per-obstacle extremes (m, arrays (K,)) over the whole path (see :func:`clearances`).
-
-    ``path``, ``ee``, ``shrunk_node``: least signed distance of the baseline, the EE nodes and
-    the shrunk base nodes; ``object``, ``shrunk``: least gap of the object box and of the
-    shrunk base footprints; ``unshrunk_depth``: greatest penetration of an unshrunk footprint;
-    ``nominal``: least footprint gap when following the nominal references with the env's
-    detection rule and transform schedule (sigma advancing ``T v_s`` per step).
-    """
-
-    path: np.ndarray
-    ee: np.ndarray
-    object: np.ndarray
-    shrunk: np.ndarray
-    shrunk_node: np.ndarray
-    unshrunk_depth: np.ndarray
-    nominal: np.ndarray
-
-
-def _nominal_gap(sc: Scenario) -> np.ndarray:
-    tr, T = sc.transform, sc.control_period
-    steps = int(math.ceil((sc.sigma_end - sc.baseline.sigma_start) / (T * sc.v_s))) + 1
-    vs = VirtualStructure(sc.baseline, sc.base_offsets, sc.v_s)
-    near = predict_detections(vs, sc.baseline.sigma_start, sc.boxes, tr.detection_range, T,
-                              steps, tr.lookahead_steps, scale=tr.a)
-    scales = FormationTransform(tr.a, tr.b, tr.L).schedule(near, T)[1][:steps]
-    sig = sc.baseline.sigma_start + np.arange(steps) * T * sc.v_s
-    _, c, y = _footprints(sc.baseline, sc.base_offsets, sig, scales)
-    bx = sc.boxes
-    return rect_gaps(c, y, _FH, bx.centres, bx.yaw, bx.half_extents).min(axis=(0, 1))
-
-
-def clearances(scenario: Scenario, step: float = 0.05) -> Clearances:
-    """Measure a scenario's obstacles against its structures along the whole path.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        Any scenario with a finite ``sigma_end`` and at least one obstacle.
-    step : float
-        Grid spacing along the path, m.
-    """
-    if not scenario.obstacles:
-        raise ValueError("clearances needs a scenario with obstacles")
-    tr = scenario.transform
-    sw = _sweep(scenario.baseline, scenario.ee_offsets, scenario.base_offsets,
-                tr.a * (1 - tr.b), step)
-    return Clearances(**_measure(sw, scenario.obstacles), nominal=_nominal_gap(scenario))
-
-
 # -- sampling -------------------------------------------------------------------------------
-_SEG_T = np.linspace(0.0, 1.0, 9)[:, None]
-
-
-def _seg_dists(p, q) -> np.ndarray:
-    """Approximate least distances (n, n) between the segments p_i q_i (sampled, 9 points)."""
-    a = p[:, None] + _SEG_T * (q - p)[:, None]  # (n, 9, 2)
-    d = a[:, None, :, None] - a[None, :, None, :]  # (n, n, 9, 9, 2)
-    return np.linalg.norm(d, axis=-1).min(axis=(2, 3))
+_SEG_T = np.linspace(0.0, 1.0, 9)  # the points sampled on an arm segment (fractions)
 
 
 def _formation_ok(ee, base, shrink, cfg: ProceduralConfig) -> bool:
@@ -325,10 +233,11 @@ def _formation_ok(ee, base, shrink, cfg: ProceduralConfig) -> bool:
         d = b[:, None] - b[None]
         if np.linalg.norm(d, axis=-1)[iu].min() < cfg.min_base_separation:
             return False
-        sep = np.maximum(np.abs(d[..., 0]) - 2 * _FH[0], np.abs(d[..., 1]) - 2 * _FH[1])
+        half = FOOTPRINT_HALF
+        sep = np.maximum(np.abs(d[..., 0]) - 2 * half[0], np.abs(d[..., 1]) - 2 * half[1])
         if sep[iu].min() < 0.05:
             return False
-        if _seg_dists(ee, b)[iu].min() < cfg.min_arm_separation:
+        if not arms_apart(ee, np.ascontiguousarray(b), _SEG_T, cfg.min_arm_separation):
             return False
     return True
 
@@ -388,14 +297,17 @@ def _place_obstacles(rng, cfg, k, path, base, shrink, sweep):
     verts, dirs, seg = path[1:]
     r_f = np.linalg.norm(base, axis=1).max() + np.hypot(-FOOTPRINT[0], FOOTPRINT[3])
     h = cfg.blend_length / 2
+    fit = fit_arrays(sweep)
+    margins = (cfg.path_clearance, cfg.ee_clearance, cfg.clear_margin, BASE_RADIUS,
+               cfg.touch_margin)
     placed = []
     for _ in range(k):
         for _ in range(cfg.max_tries):
             j = int(rng.integers(len(seg)))
             side = float(_signs(rng))
             ymax = np.max(side * base[:, 1])
-            e_lo = shrink * ymax + max(_FH[1] + cfg.clear_margin, BASE_RADIUS + 1e-3)
-            e_hi = ymax + _FH[1] - cfg.touch_margin
+            e_lo = shrink * ymax + max(FOOTPRINT_HALF[1] + cfg.clear_margin, BASE_RADIUS + 1e-3)
+            e_hi = ymax + FOOTPRINT_HALF[1] - cfg.touch_margin
             ln = rng.uniform(*cfg.obstacle_length)
             u_lo = (cfg.obstacle_lead if j == 0 else h) + r_f + ln / 2
             u_hi = seg[j] - (0.0 if j == len(seg) - 1 else h) - r_f - ln / 2
@@ -404,22 +316,20 @@ def _place_obstacles(rng, cfg, k, path, base, shrink, sweep):
             th = rng.uniform(*cfg.obstacle_thickness)
             e, u = rng.uniform(e_lo, e_hi), rng.uniform(u_lo, u_hi)
             nrm = np.array([-dirs[j, 1], dirs[j, 0]])
-            ob = BoxObstacle(center=verts[j] + u * dirs[j] + side * (e + th / 2) * nrm,
-                             half_extents=[ln / 2, th / 2], yaw=float(np.arctan2(*dirs[j, ::-1])),
-                             height=cfg.obstacle_height)
-            m = {key: val[0] for key, val in _measure(sweep, [ob]).items()}
-            if (m["path"] < cfg.path_clearance or m["ee"] < cfg.ee_clearance
-                    or m["object"] < cfg.clear_margin or m["shrunk"] < cfg.clear_margin
-                    or m["shrunk_node"] < BASE_RADIUS or m["unshrunk_depth"] < cfg.touch_margin):
+            centre = verts[j] + u * dirs[j] + side * (e + th / 2) * nrm
+            box = (float(centre[0]), float(centre[1]), ln / 2, th / 2,
+                   float(np.arctan2(*dirs[j, ::-1])))
+            if not obstacle_fits(box, *fit, margins):  # _measure's minima vs the margins
                 continue
-            if any(rect_gap(ob.center, ob.yaw, ob.half_extents, o.center, o.yaw,
-                             o.half_extents) < cfg.obstacle_gap for o in placed):
+            if not gaps_at_least(box, np.array(placed, dtype=float).reshape(-1, 5),
+                                 cfg.obstacle_gap):
                 continue
-            placed.append(ob)
+            placed.append(box)
             break
         else:
             return None
-    return tuple(placed)
+    return tuple(BoxObstacle(center=b[:2], half_extents=b[2:4], yaw=b[4],
+                             height=cfg.obstacle_height) for b in placed)
 
 
 def _initial_state(rng, cfg, baseline, ee_off, base_off, speed):
@@ -458,7 +368,7 @@ def _sample(rng: np.random.Generator, cfg: ProceduralConfig, tag: str = "") -> S
             continue  # an inner base node would nearly stop (or back up) in a corner
         obstacles = ()
         if k:
-            sweep = _sweep(path[0], ee, base, 1 - b)
+            sweep = path_sweep(path[0], ee, base, 1 - b)
             obstacles = _place_obstacles(rng, cfg, k, path, base, 1 - b, sweep)
             if obstacles is None:
                 continue
@@ -469,7 +379,7 @@ def _sample(rng: np.random.Generator, cfg: ProceduralConfig, tag: str = "") -> S
             obstacles=obstacles, graph=graph, transform=spec, control_period=cfg.control_period,
             v_s=cfg.v_s, object_mass=cfg.object_mass, robot=cfg.robot,
             **_initial_state(rng, cfg, baseline, ee, base, baseline.speed))
-        if not k or np.all(_nominal_gap(sc) > 0.0):
+        if not k or nominal_run_clear(sc):
             return sc
     raise RuntimeError(f"no valid scenario with n={n} and {k} obstacles in {cfg.max_tries} "
                        "tries; loosen the config (turns vs blend_length, path and segment "

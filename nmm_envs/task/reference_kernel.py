@@ -22,7 +22,7 @@ import numpy as np
 from .baseline_kernel import POLYLINE, SINE, kernel_args, state_point
 from .node_kernel import node_point
 
-__all__ = ["formation_schedule", "served_references"]
+__all__ = ["count_sequence", "formation_schedule", "next_count", "served_references"]
 
 
 def served_references(kind, which, params, sigma, step, end, rate, v_s, ee_off, base_off,
@@ -115,6 +115,23 @@ def formation_schedule(count, near, L, a, b, T: float):
     return scales, rates, following
 
 
+@numba.njit(nogil=True)
+def next_count(c, near, L):  # pragma: no cover - compiled
+    """Eq. 26's count transition: ``min(c + 1, L)`` after a detection (``near``), else
+    ``max(c - 1, 0)``."""
+    return min(c + 1, L) if near else max(c - 1, 0)
+
+
+@numba.njit(nogil=True)
+def count_sequence(count, near, L):  # pragma: no cover - compiled
+    """The counts (J + 1,) of int from ``count`` through the detections ``near`` (J,) bool."""
+    out = np.empty(near.shape[0] + 1, dtype=np.int64)
+    out[0] = count
+    for j in range(near.shape[0]):
+        out[j + 1] = next_count(out[j], near[j], L)
+    return out
+
+
 @numba.njit(nogil=True, inline="always")
 def _scale_at(c, a, b, L):  # pragma: no cover - compiled
     """``a (1 - b clip(c, 0, L) / L)``."""
@@ -128,7 +145,7 @@ def _schedule(count, near, L, a, b, T, scales, rates, following):  # pragma: no 
         c = count[r]
         prev = _scale_at(c, a[r], b[r], L[r])
         for j in range(M):
-            c = int(min(c + 1.0, L[r])) if near[r, j] else max(c - 1, 0)
+            c = int(next_count(c, near[r, j], L[r]))
             if j == 0:
                 following[r] = c
             y = _scale_at(c, a[r], b[r], L[r])

@@ -43,6 +43,7 @@ import numpy as np
 from .baseline import Baseline, BaselineState, _as_sigma
 from .node_kernel import node_formulas
 from .path_kernel import increments
+from .reference_kernel import count_sequence, next_count
 
 __all__ = [
     "FormationTransform",
@@ -315,8 +316,7 @@ class FormationTransform:
 
     def next_count(self, near: bool, count: int | None = None) -> int:
         """Pure transition: ``clip(count + 1 if near else count - 1, 0, L)``."""
-        c = self.count if count is None else int(count)
-        return min(c + 1, self.L) if near else max(c - 1, 0)
+        return int(next_count(self.count if count is None else int(count), bool(near), self.L))
 
     def scale_at(self, count) -> np.ndarray:
         """Y at the given count(s), shape (..., 2, 2)."""
@@ -362,10 +362,8 @@ class FormationTransform:
         rates : ndarray (J, 2, 2)
             Forward rates on each interval, 1/s.
         """
-        counts = [self.count if count is None else int(count)]
-        for flag in np.asarray(near, dtype=bool).ravel().tolist():
-            counts.append(self.next_count(flag, counts[-1]))
-        counts = np.array(counts)
+        counts = count_sequence(self.count if count is None else int(count),
+                                np.ascontiguousarray(near, dtype=bool).ravel(), self.L)
         scales = self.scale_at(counts)
         return counts, scales, np.diff(scales, axis=0) / _check_T(T)
 
