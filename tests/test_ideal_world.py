@@ -630,3 +630,29 @@ def test_state_shapes_and_speed():
         world.step(U[k], U[k])
     per_step = (time.perf_counter() - t0) / 200
     assert per_step < 5e-3  # typically well under a millisecond
+
+
+@pytest.mark.filterwarnings("ignore:initial state adjusted")
+def test_partial_resets_place_each_start_state_as_a_fresh_world_does(team_config, team_init):
+    """Resetting envs with the start state of the last reset again (a fixed scenario) reuses
+    its placement; any other start state is placed anew: the reset rows equal a fresh world's
+    (one base out of reach, so the placement moves it)."""
+    from nmm_envs.sim.heading import heading_direction
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    far = TeamInit(ee_pos=team_init.ee_pos, base_pos=team_init.base_pos + [[0.0, 0.9], [0, 0],
+                                                                            [0, 0]],
+                   heading=team_init.heading)
+    w = BatchIdealWorld([team_config] * 3, [team_init] * 3)
+    u = np.full((3, 3, 2), 0.2)
+    for init in (team_init, team_init, far, far, team_init):
+        w.step(u, u)
+        s = w.reset_envs([1], [team_config], [init])
+        fresh = BatchIdealWorld([team_config], [init]).state()
+        for f in ("ee_pos", "base_pos", "heading", "heading_dir", "object_pose", "arm_angles"):
+            np.testing.assert_array_equal(getattr(s, f)[1], getattr(fresh, f)[0], err_msg=f)
+        assert bool(w.placements[1].adjustments) == (init is far)
+        np.testing.assert_array_equal(s.heading_dir, heading_direction(s.heading))  # every row
+    placed = w.placements[1]
+    w.reset_envs([1], [team_config], [team_init])
+    assert w.placements[1] is placed  # the same start state: placed once

@@ -204,6 +204,7 @@ class BatchIdealWorld:
         self.break_force = np.zeros((B, n, 3))
         self.steps = np.zeros(B, dtype=np.int64)
         self.placements = [None] * B
+        self._last_placement = None  # (config, init, placement) of the last placement made
         self._out = None
         self.reset_envs(np.arange(B), configs, inits)
 
@@ -243,7 +244,12 @@ class BatchIdealWorld:
                 )
             key = (id(cfg), id(init))  # envs started alike share one placement
             if key not in placed:
-                placed[key] = place_team(cfg, init, ees_on_grasp_points=False)
+                last = self._last_placement  # a fixed scenario starts every episode alike
+                if last is not None and last[0] is cfg and last[1] is init:
+                    placed[key] = last[2]
+                else:
+                    placed[key] = place_team(cfg, init, ees_on_grasp_points=False)
+                    self._last_placement = (cfg, init, placed[key])  # (frozen inputs)
             pl = placed[key]
             self.placements[b] = pl
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
@@ -270,8 +276,12 @@ class BatchIdealWorld:
             valid[:, None, :]
         )
         self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
-        self._heading_dir = heading_direction(self._heading)  # cos, sin (B, n, 2)
         rows = slice(None) if len(index) == self.num_envs or self._out is None else index
+        if isinstance(rows, slice):  # cos, sin (B, n, 2), elementwise: the reset rows only
+            self._heading_dir = heading_direction(self._heading)
+        else:
+            self._heading_dir = _set_rows(self._heading_dir, rows,
+                                          heading_direction(self._heading[rows]))
         self._store(rows, self._derive(rows))
         return self.state()
 
