@@ -208,7 +208,7 @@ def main(argv=None) -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
     p.add_argument("--kinds", nargs="+", default=["example_a", "procedural_n5", "procedural_n16"])
     p.add_argument("--max-procedural", type=int, default=1024,
-                   help="largest procedural batch (its reset draws B scenarios, ~20-70 ms each)")
+                   help="largest procedural batch (its reset draws B scenarios, ~15-35 ms each)")
     args = p.parse_args(argv)
     rows, costs = [], {}
     for B in tqdm(args.batches, desc="bench_vector"):
