@@ -212,6 +212,30 @@ def test_out_of_bound_actions_are_clipped_and_counted():
     env.close()
 
 
+def test_step_infos_hold_the_documented_keys_with_numbers_in_order():
+    """Every agent's step info: the keys of ``_INFO_KEYS`` in that order (TorchRL and loggers
+    key on them), Python numbers and bools, the reward terms summing to the reward; the last
+    step adds the episode summary."""
+    from nmm_envs.envs.coop_transport import _INFO_KEYS
+    from nmm_envs.task.transport import REWARD_TERMS
+
+    env = CoopTransportEnv("example_b", backend="ideal", action_format="flat", max_cycles=3)
+    env.reset(seed=1)
+    for k in range(3):
+        _, rewards, _, _, info = env.step({a: np.full(4, 0.3 * (i + 1))
+                                           for i, a in enumerate(env.agents)})
+        for a, inf in info.items():
+            keys = list(_INFO_KEYS) + (["episode_summary"] if k == 2 else [])
+            assert list(inf) == keys
+            assert list(inf["reward_terms"]) == list(REWARD_TERMS)
+            assert sum(inf["reward_terms"].values()) == pytest.approx(rewards[a])
+            assert all(type(inf[key]) in (float, int, bool) for key in _INFO_KEYS[1:])
+            assert type(inf["collision"]) is bool and type(inf["failure"]) is int
+        assert len({inf["sync_error"] for inf in info.values()}) == 1  # shared metrics
+        assert len({inf["ee_error"] for inf in info.values()}) == 3  # per agent
+    env.close()
+
+
 def test_stepping_a_finished_env_raises():
     env = CoopTransportEnv("example_a", backend="ideal", max_cycles=2)
     with pytest.raises(RuntimeError, match="reset"):

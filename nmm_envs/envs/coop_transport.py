@@ -333,14 +333,19 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         failure = int(outcome.failure[0])
         delivered = bool(outcome.delivered[0])
         sh = outcome.shared
-        shared = (*(float(sh[k][0]) for k in _INFO_SHARED), delivered, failure)
+        shared = {k: float(sh[k][0]) for k in _INFO_SHARED}
+        shared["delivered"], shared["failure"] = delivered, failure
         pa = outcome.per_agent
-        per_agent = zip(*(pa[key][0].tolist() for key in _INFO_PER_AGENT), strict=True)
+        per_agent = zip(*[pa[key][0].tolist() for key in _INFO_PER_AGENT], strict=True)
         term_rows = outcome.reward_terms[:, 0].T.tolist()  # (n, terms)
-        infos = {a: dict(zip(_INFO_KEYS, (dict(zip(REWARD_TERMS, terms_i, strict=True)),
-                                          clipped_i, *values, *shared), strict=True))
-                 for a, terms_i, clipped_i, values in zip(agents, term_rows, clipped[0].tolist(),
-                                                          per_agent, strict=True)}
+        infos = {}  # each agent's keys in _INFO_KEYS order
+        for a, terms_i, clipped_i, values in zip(agents, term_rows, clipped[0].tolist(),
+                                                 per_agent, strict=True):
+            info = {"reward_terms": dict(zip(REWARD_TERMS, terms_i, strict=True)),
+                    "clipped": clipped_i}
+            info.update(zip(_INFO_PER_AGENT, values, strict=True))
+            info.update(shared)
+            infos[a] = info
         if terminated or truncated:
             summary = self.core.task.episode_summary(0, delivered, failure)
             for a in self.agents:
