@@ -279,7 +279,7 @@ def test_compiled_rejection_tests_decide_as_the_minima_over_every_point():
         # footprints against boxes: every gap > 0
         c_fp, y_fp = anchors[:40] + rng.normal(0.0, 0.3, (40, 2)), rng.uniform(-3, 3, 40)
         clear = rect_gaps(c_fp, y_fp, cl.FOOTPRINT_HALF, others, other_y, other_h).min() > 0.0
-        assert rects_clear(c_fp, y_fp, cl.FOOTPRINT_HALF, others, other_h, other_y) == clear
+        assert rects_clear(c_fp, y_fp, cl.FOOTPRINT_HALF, others, other_y, other_h) == clear
         outcomes.add(("clear", bool(clear)))
     assert outcomes == {True, False, ("clear", True), ("clear", False)}
     # a scenario the sampler accepted: its nominal run clears every obstacle

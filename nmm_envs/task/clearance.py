@@ -135,8 +135,8 @@ def nominal_run_clear(sc: Scenario) -> bool:
     ``nominal`` clearance of :func:`clearances` > 0, decided early)."""
     bx = sc.boxes
     c, y = _nominal_footprints(sc)
-    return rects_clear(c.reshape(-1, 2), y.reshape(-1), FOOTPRINT_HALF, bx.centres,
-                       bx.half_extents, bx.yaw)
+    return rects_clear(c.reshape(-1, 2), y.reshape(-1), FOOTPRINT_HALF, bx.centres, bx.yaw,
+                       bx.half_extents)
 
 
 def clearances(scenario: Scenario, step: float = 0.05) -> Clearances:

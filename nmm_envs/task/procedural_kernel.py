@@ -102,9 +102,10 @@ def obstacle_fits(box, path, ee, obj_c, obj_y, obj_h, shrunk_node, shrunk_c, shr
 
 
 @numba.njit(nogil=True)
-def rects_clear(c, y, h, centres, half, yaw):  # pragma: no cover - compiled
+def rects_clear(c, y, h, centres, yaw, half):  # pragma: no cover - compiled
     """Whether every rectangle (centres ``c`` (P, 2), yaws ``y`` (P,), half sizes ``h`` (2,))
-    has a gap > 0 to every box (``centres`` (K, 2), ``half`` (K, 2), ``yaw`` (K,))."""
+    has a gap > 0 to every box (``centres`` (K, 2), ``yaw`` (K,), ``half`` (K, 2)): the
+    arguments of :func:`~nmm_envs.sim.geometry2d.rect_gaps`, in its order."""
     for j in range(centres.shape[0]):
         box = (centres[j, 0], centres[j, 1], half[j, 0], half[j, 1], yaw[j])
         if _gap_below(c, y, h, box, 0.0, True):
