@@ -90,6 +90,9 @@ class ObservationLayout:
         self._others = np.array(
             [[j for j in range(n_robots) if j != i] for i in range(n_robots)], dtype=np.int64
         ).reshape(n_robots, n_robots - 1)
+        # every other robot in index order (no neighbour_slots): the kernel reads the graph
+        self._by_graph = n_robots > 1 and self.neighbour_rows > 0 and neighbour_slots is None
+        self._slot_order = self._others[None]  # (1, n, n - 1): every env's
         h1 = horizon + 1
         self.fields: list[tuple[str, tuple[int, ...]]] = [
             ("ee_pos", (2,)),
@@ -185,20 +188,17 @@ class ObservationLayout:
             rows = np.asarray(rows, dtype=np.int64)
             if out is None or out.shape != (B, n, self.size) or out.dtype != np.float32:
                 raise ValueError(f"out must be a float32 array ({B}, {n}, {self.size}) with rows")
-        if n > 1 and self.neighbour_rows and self.neighbour_slots is None:
-            # every other robot in index order: the kernel reads the graph itself
-            idx, mask, by_graph = self._others[None], adjacency, True  # (1, n, n-1), (B, n, n)
+        if self._by_graph:  # (1, n, n - 1) and the graph (B, n, n)
+            nb = (self._slot_order, np.asarray(adjacency), True)
         elif n > 1 and self.neighbour_rows:
             idx, mask = self._neighbours(s, adjacency)  # (B, n, M) each
-            by_graph = False
+            nb = (_f64(idx, dtype=np.int64), mask, False)
         else:
-            by_graph = False
-            idx, mask = np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0))
+            nb = (np.zeros((B, n, 0), np.int64), np.zeros((B, n, 0)), False)
         hd = s.heading_dir  # cos, sin of the headings where the world keeps them
         # a BatchState's fields are arrays (the kernel takes any real dtype and strides)
         own = (s.ee_pos, s.ee_vel, s.base_pos, s.base_vel, s.heading,
                _NO_DIRECTION if hd is None else hd, hd is not None, s.arm_angles)
-        nb = (_f64(idx, dtype=np.int64), np.asarray(mask), by_graph)
         tail = (s.object_pose, s.object_vel, s.internal_force, s.grasp_force, s.grasp_intact)
         return out, rows, own, nb, tail
 

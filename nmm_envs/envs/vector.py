@@ -158,7 +158,7 @@ class BatchTransportEnv:
         outcome, truncated, clipped = core.step(raw)
         obs = core.observe()
         terminated = outcome.terminated
-        infos = {key: v for key, v in outcome.per_agent.items()}
+        infos = dict(outcome.per_agent)
         infos.update(outcome.shared)
         infos["reward_terms"] = dict(zip(REWARD_TERMS, outcome.reward_terms, strict=True))
         infos["clipped"] = clipped

@@ -222,9 +222,8 @@ def _splice(old, rows, new):
     return type(old)(**kw)
 
 
-@dataclass(frozen=True, eq=False)
-class StepOutcome:
-    """What one transition produced, per env.
+class StepOutcome(NamedTuple):
+    """What one transition produced, per env (immutable: a named tuple, built every step).
 
     Attributes
     ----------

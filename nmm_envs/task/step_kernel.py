@@ -29,9 +29,20 @@ from .path_kernel import _advance
 from .reference_kernel import _SERVED, _schedule
 from .score_kernel import ENV_TERMS, _accumulate, _step
 
-__all__ = ["compiled_detections", "compiled_step"]
+__all__ = ["AGENT_ROWS", "PARAMS", "compiled_detections", "compiled_step"]
 
 _GAP_SUM = ENV_TERMS.index("gap_sum")
+
+PARAMS = ("sigma_end", "nominal", "gamma", "w_pos", "w_vel", "tr_L", "tr_a", "tr_b", "v_s", "tol",
+          "denom", "u_max", "range", "n_edges")
+"""The rows of the task's per-env parameter block (len(PARAMS), B) that :func:`compiled_step`
+takes whole (one argument instead of one per parameter): sigma_end, T v_s (``nominal``), eq.
+27's gamma and weights, the transform's L, a and b, v_s, the delivery tolerance, the sync
+denominator ``max(2 |E|, 1)``, u_max, the detection range and the number of edges |E|."""
+
+AGENT_ROWS = 13
+"""Rows of the per-agent block (13, B, n) of :func:`compiled_step`: the errors (0-3), the
+internal force (4), the saturation (5) and the reward terms (6-12)."""
 
 
 def _kernel_for(kind: int):
@@ -39,18 +50,23 @@ def _kernel_for(kind: int):
     served = _SERVED[kind]
 
     @numba.njit(nogil=True, error_model="numpy")
-    def kernel(advance_here, full, sigma_k, nodes_k, tangent_k, prev, path, count, near, formation,
-               baseline, which, v_s, ee_off, base_off, own, contacts, internal, actions,
-               clipped, weights, flimit, pose, intact, peak_grasp, end_xy, tol, term_col, adj,
-               edges, denom, u_max, substeps, acc, counts, steps_k, max_cycles, sigma, rate,
-               steps, served_out, score_out):  # pragma: no cover - compiled
-        end, T, nominal, gamma, w_pos, w_vel = path
+    def kernel(advance_here, full, sigma_k, nodes_k, tangent_k, xm0, xb0, vm0, vb0, T, params,
+               count, near, baseline, which, offsets, xm, xb, vm, vb, c_bo, c_bb, c_ao, internal,
+               actions, clipped, weights, flimit, pose, intact, peak_grasp, end_xy, term_col,
+               graph, substeps, acc, counts, steps_k, max_cycles, sigma, rate, agent, rewards,
+               sp, nodes, tangent, ss, ints, env_out, flags, collided
+               ):  # pragma: no cover - compiled
+        # the blocks' rows (PARAMS, AGENT_ROWS and compiled_step's Returns)
+        end, nominal, gamma, w_pos, w_vel = params[0], params[1], params[2], params[3], params[4]
+        L, a, b, v_s, tol, denom, u_max = (params[5], params[6], params[7], params[8], params[9],
+                                           params[10], params[11])
+        ee_off, base_off, adj, edges = offsets[0], offsets[1], graph[0], graph[1]
         if advance_here:  # else ``sigma`` and ``rate`` hold the update already
             _advance(sigma_k, end, T, nominal, gamma, w_pos, w_vel, nodes_k[0, :, 0, 0],
-                     nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0], nodes_k[1, :, 1, 0], prev[0],
-                     prev[1], prev[2], prev[3], tangent_k[:, 0], tangent_k[:, 1], sigma, rate)
-        sig, phi, nodes, tangent, scales, srates, following = served_out
-        L, a, b = formation
+                     nodes_k[0, :, 1, 0], nodes_k[1, :, 0, 0], nodes_k[1, :, 1, 0], xm0, xb0,
+                     vm0, vb0, tangent_k[:, 0], tangent_k[:, 1], sigma, rate)
+        sig, phi, scales, srates = sp[0], sp[1], ss[0], ss[1]
+        following, failure, steps = ints[0], ints[1], ints[2]
         _schedule(count, near, L, a, b, T, scales, srates, following)
         sine, s0, p0, v0, cs, w, dv, theta = baseline
         bad = served(which, sine, s0, p0, v0, cs, w, dv, theta, sigma, nominal, end, rate, v_s,
@@ -59,13 +75,14 @@ def _kernel_for(kind: int):
             return bad, False
         B, n = sigma.shape[0], sigma.shape[2]
         sync, sq = np.empty((B, n)), np.empty((4, B, n))
-        (err, force, sat, rows, rewards, env, collided, delivered, terminated, failure,
-         formation_error, truncated) = score_out
-        _step(own[0], own[1], own[2], own[3], nodes[0, :, 0, 0], nodes[0, :, 1, 0],
-              nodes[1, :, 0, 0], nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges,
-              contacts[0], contacts[1], contacts[2], internal, actions, clipped, weights, flimit,
-              pose, intact, peak_grasp, ee_off, end_xy, tol, end, term_col, sync, sq, err,
-              force, sat, rows, rewards, env, collided, delivered, terminated, failure)
+        E = env_out.shape[0] - 1
+        env, formation_error = env_out[:E], env_out[E]
+        terminated, truncated, delivered = flags[0], flags[1], flags[2]
+        _step(xm, xb, vm, vb, nodes[0, :, 0, 0], nodes[0, :, 1, 0], nodes[1, :, 0, 0],
+              nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges, c_bo, c_bb, c_ao,
+              internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, ee_off,
+              end_xy, tol, end, term_col, sync, sq, agent[0:4], agent[4], agent[5], agent[6:13],
+              rewards, env, collided, delivered, terminated, failure)
         _accumulate(env, denom, u_max, substeps, acc, counts)
         ended = False
         for e in range(B):
@@ -81,11 +98,10 @@ def _kernel_for(kind: int):
 _KERNELS = {k: _kernel_for(k) for k in (SINE, POLYLINE)}
 
 
-def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, prev, path,
-                  count, near, formation, baseline, which, v_s, ee_off, base_off, own, contacts,
-                  internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, end_xy,
-                  tol, term_col, adj, edges, denom, u_max, substeps, acc, counts, steps_k,
-                  max_cycles, sigma, rate):
+def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, prev, T, params,
+                  count, near, baseline, which, offsets, own, contacts, internal, actions,
+                  clipped, weights, flimit, pose, intact, peak_grasp, end_xy, term_col, graph,
+                  substeps, acc, counts, steps_k, max_cycles, sigma, rate):
     """One control step of B envs (n robots, H preview steps, M = H + 1).
 
     Parameters
@@ -102,21 +118,24 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         current nodes' unit tangents.
     prev, own : tuple of 4 ndarrays (B, n, 2)
         EE position, base position, EE velocity and base velocity at steps k and k + 1.
-    path : tuple
-        ``(sigma_end (B,), T, T v_s (B,), gamma, w_pos, w_vel (B,))``.
+    T : float
+        Control period, s.
+    params : ndarray (len(PARAMS), B)
+        The per-env parameters, rows :data:`PARAMS`.
     count : ndarray (B,) of int
         The transform's count at step k + 1; ``near`` (B, M) bool its detections.
-    formation : tuple of 3 ndarrays (B,)
-        The transform's L, a and b.
     baseline, which : tuple, ndarray (B,) of int
         :func:`~.baseline_kernel.kernel_args` and each env's parameter set.
-    v_s, ee_off, base_off
-        As :func:`~.reference_kernel.served_references`.
-    own ... substeps
-        The state at step k + 1 and the rest of :func:`~.score_kernel.step_terms`' inputs
-        (``end_xy`` is its ``end``, ``flimit`` its ``force_limit``), then
-        :func:`~.score_kernel.accumulate`'s ``denom``, ``u_max``, ``substeps``; ``acc`` and
-        ``counts`` are updated in place.
+    offsets : ndarray (2, B, n, 2)
+        The EE and base node offsets (``ee_off``, ``base_off`` of
+        :func:`~.reference_kernel.served_references`).
+    contacts ... peak_grasp, end_xy, term_col
+        The rest of :func:`~.score_kernel.step_terms`' inputs at step k + 1 (``contacts`` its
+        three flags, ``end_xy`` its ``end``, ``flimit`` its ``force_limit``).
+    graph : ndarray (2, B, n, n) of bool
+        The adjacency and its upper triangle (the edges).
+    substeps, acc, counts
+        :func:`~.score_kernel.accumulate`'s (``acc`` and ``counts`` updated in place).
     steps_k : ndarray (B,) of int
         Each env's steps so far (the returned ``steps`` is one more).
     max_cycles : ndarray (B,) of int
@@ -136,6 +155,9 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
     any_ended : bool
         Whether any env terminated or was truncated.
 
+    The outputs are views of a few new arrays per step (rewards and the episode ends on their
+    own): each has the shape and dtype named above.
+
     Raises
     ------
     ValueError
@@ -143,25 +165,29 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
     """
     B, _, n = sigma_k.shape
     M = near.shape[1]
-    served_out = (np.empty((B, 2, M, n)), np.empty((B, 2, M, n)), np.empty((4, B, 2, M, n, 2)),
-                  np.empty((B, 2, n, 2)), np.empty((B, M)), np.empty((B, M)),
-                  np.empty(B, dtype=np.int64))
-    score_out = (np.empty((4, B, n)), np.empty((B, n)), np.empty((B, n)), np.empty((7, B, n)),
-                 np.empty((B, n)), np.zeros((len(ENV_TERMS), B)), np.empty((B, n), np.bool_),
-                 np.empty(B, np.bool_), np.empty(B, np.bool_), np.empty(B, np.int64), np.empty(B),
-                 np.empty(B, np.bool_))
-    steps = np.empty(B, dtype=np.int64)
+    agent, rewards = np.empty((AGENT_ROWS, B, n)), np.empty((B, n))
+    sp, nodes, tangent = np.empty((2, B, 2, M, n)), np.empty((4, B, 2, M, n, 2)), np.empty(
+        (B, 2, n, 2))
+    ss, ints = np.empty((2, B, M)), np.empty((3, B), dtype=np.int64)
+    env = np.zeros((len(ENV_TERMS) + 1, B))  # the terms, then the formation error
+    flags, collided = np.empty((3, B), np.bool_), np.empty((B, n), np.bool_)
     # ``full`` is False, passed in: a constant in the kernel would compile the served pass
     # again for a literal argument (the reset's pass takes a run-time bool)
-    bad, ended = _KERNELS[kind](advance_here, False, sigma_k, nodes_k, tangent_k, prev, path,
-                                count, near, formation, baseline, which, v_s, ee_off, base_off,
-                                own, contacts, internal, actions, clipped, weights, flimit, pose,
-                                intact, peak_grasp, end_xy, tol, term_col, adj, edges, denom,
-                                u_max, substeps, acc, counts, steps_k, max_cycles, sigma, rate,
-                                steps, served_out, score_out)
+    xm0, xb0, vm0, vb0 = prev
+    xm, xb, vm, vb = own
+    bad, ended = _KERNELS[kind](advance_here, False, sigma_k, nodes_k, tangent_k, xm0, xb0, vm0,
+                                vb0, T, params, count, near, baseline, which, offsets, xm, xb,
+                                vm, vb, *contacts, internal, actions, clipped, weights, flimit,
+                                pose, intact, peak_grasp, end_xy, term_col, graph, substeps,
+                                acc, counts, steps_k, max_cycles, sigma, rate, agent, rewards,
+                                sp, nodes, tangent, ss, ints, env, flags, collided)
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
-    return served_out, score_out, steps, ended
+    E = len(ENV_TERMS)
+    served = (sp[0], sp[1], nodes, tangent, ss[0], ss[1], ints[0])
+    score = (agent[0:4], agent[4], agent[5], agent[6:], rewards, env[:E], collided, flags[2],
+             flags[0], ints[1], env[E], flags[1])
+    return served, score, ints[2], ended
 
 
 _SLACK = 1e-6  # m, added to the broad phase's bound (rounding in the node positions: ~1e-12)

@@ -67,7 +67,7 @@ from .path_kernel import advance_sigmas
 from .reference_kernel import formation_schedule, served_references
 from .scenario import Scenario
 from .score_kernel import ACC_COUNTS, ACC_TERMS, ENV_TERMS, accumulate, step_terms
-from .step_kernel import compiled_detections, compiled_step
+from .step_kernel import PARAMS, compiled_detections, compiled_step
 from .virtual_structure import ReferenceState
 
 __all__ = [
@@ -157,16 +157,12 @@ class TransportTask:
         self.scenarios = [None] * B
         self.baselines = BaselineBatch([sc.baseline for sc in scenarios])
         self.obstacles = PaddedObstacles(B)
-        z = np.zeros(B)
-        self._ee_off, self._base_off = np.zeros((B, n, 2)), np.zeros((B, n, 2))
-        self._sigma_end, self._v_s = z.copy(), z.copy()
-        self._gamma, self._w_pos, self._w_vel = z.copy(), z.copy(), z.copy()
-        self._tr_a, self._tr_b, self._tr_L, self._range = z.copy(), z.copy(), z.copy(), z.copy()
-        self._tol, self._u_max, self._end = z.copy(), z.copy(), np.zeros((B, 2))
-        self._sig_init = np.zeros((B, 2, n))
-        self.adjacency = np.zeros((B, n, n), dtype=bool)
-        self._edges = self.adjacency.copy()
-        self._n_edges = z.copy()
+        # per-env parameters in three blocks, their names views of them (:meth:`_bind`)
+        self._params = np.zeros((len(PARAMS), B))
+        self._offsets = np.zeros((2, B, n, 2))  # EE and base node offsets
+        self._graph = np.zeros((2, B, n, n), dtype=bool)  # adjacency and edges
+        self._bind()
+        self._end, self._sig_init = np.zeros((B, 2)), np.zeros((B, 2, n))
         self._no_near = np.zeros((B, self.horizon + 1), dtype=bool)
         # the references: built from the served pass when first read (``_pending``) or kept
         self._refs = self._pending = None
@@ -175,6 +171,15 @@ class TransportTask:
         self.reset_envs(np.arange(B), scenarios)
 
     # ------------------------------------------------------------------------------------
+    def _bind(self) -> None:
+        """The per-env parameters' names as views of their blocks: ``_<name>`` for each of
+        :data:`~.step_kernel.PARAMS`, ``_ee_off`` / ``_base_off`` and ``adjacency`` /
+        ``_edges`` (the compiled step takes the blocks whole)."""
+        for name, row in zip(PARAMS, self._params, strict=True):
+            setattr(self, "_" + name, row)
+        self._ee_off, self._base_off = self._offsets
+        self.adjacency, self._edges = self._graph
+
     def _load(self, b: int, sc: Scenario) -> None:
         if sc.n_robots != self.n:
             raise ValueError(
@@ -206,14 +211,16 @@ class TransportTask:
         """Start the envs ``index`` again (with new scenarios for them, if given); their
         references follow (:attr:`references`)."""
         index = np.asarray(index, dtype=np.int64).ravel()
+        # every block replaced, never mutated: what was handed out (references, the deferred
+        # pass's arguments) keeps the arrays it had
+        self._params, self._offsets, self._graph = (self._params.copy(), self._offsets.copy(),
+                                                    self._graph.copy())
+        self._bind()
         if scenarios is not None:
             scenarios = list(scenarios)
             if len(scenarios) != len(index):
                 raise ValueError("reset_envs needs one scenario per env index")
-            for name in ("_ee_off", "_base_off", "_sigma_end", "_v_s", "_gamma", "_w_pos",
-                         "_w_vel", "_tr_a", "_tr_b", "_tr_L", "_range", "_tol", "_u_max",
-                         "_end", "_sig_init", "adjacency", "_edges", "_n_edges"):
-                setattr(self, name, getattr(self, name).copy())
+            self._end, self._sig_init = self._end.copy(), self._sig_init.copy()
             for b, sc in zip(index, scenarios, strict=True):
                 self._load(int(b), sc)
             self.obstacles.set_many(index, [sc.obstacles for sc in scenarios])
@@ -241,10 +248,13 @@ class TransportTask:
         self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
-        self._denom = np.maximum(2.0 * self._n_edges, 1.0)
+        self._denom[:] = np.maximum(2.0 * self._n_edges, 1.0)
         valid = self.obstacles.valid
         self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
-        self._nominal = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
+        self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
+        compiled = self.baselines.compiled()  # the compiled step's baseline arguments
+        self._compiled = None if compiled is None else (*compiled[:2],
+                                                        kernel_args(compiled[0], compiled[2]))
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
         made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
@@ -430,7 +440,7 @@ class TransportTask:
                           max_cycles) -> StepOutcome:
         """:meth:`advance` in one compiled call (:func:`~.step_kernel.compiled_step`): the same
         steps, the references built when first read."""
-        kind, which, params = compiled
+        kind, which, kargs = self._compiled
         T, nodes_k, end = self.T, self._nodes, self._sigma_end
         detect = self._any_obstacle
         if detect:  # the detections need the new sigmas first
@@ -443,17 +453,14 @@ class TransportTask:
         c = new.contacts
         served, score, steps, ended = compiled_step(
             kind, not detect, self._sigma, nodes_k, self._tangent,
-            (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel),
-            (end, T, self._nominal, self._gamma, self._w_pos, self._w_vel), self._next_count,
-            near, (self._tr_L, self._tr_a, self._tr_b), kernel_args(kind, params), which,
-            self._v_s, self._ee_off, self._base_off,
+            (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel), T, self._params,
+            self._next_count, near, kargs, which, self._offsets,
             (new.ee_pos, new.base_pos, new.ee_vel, new.base_vel),
             (c.base_obstacle, c.base_base, c.arm_obstacle), new.internal_force, actions,
             clipped, self._weight_vector, self.grasp_force_limit, new.object_pose,
-            new.grasp_intact, new.peak_grasp_force, self._end, self._tol,
-            self.terminate_on_collision, self.adjacency, self._edges, self._denom, self._u_max,
-            np.ascontiguousarray(c.substeps, np.int64), self._acc_rows, self._count_rows,
-            self.steps, max_cycles, sigma, rate)
+            new.grasp_intact, new.peak_grasp_force, self._end, self.terminate_on_collision,
+            self._graph, np.ascontiguousarray(c.substeps, np.int64), self._acc_rows,
+            self._count_rows, self.steps, max_cycles, sigma, rate)
         self.count, self.steps = self._next_count, steps  # the count: eq. 26's, as above
         sig, phi, nodes, tangent, scales, srates, following = served
         self._sigma, self._rate = sigma, rate
