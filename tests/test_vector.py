@@ -107,6 +107,28 @@ def test_bitwise_determinism_and_seed_sensitivity():
     assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_step_returns_new_arrays_that_later_steps_leave_alone():
+    """What a step hands out (observations, rewards, episode ends, infos) is never written by
+    a later step or auto-reset, and the rewards hold their own memory (a rollout kept as a
+    list of reward arrays keeps nothing else alive)."""
+    env = nmm_envs.make_env("example_a", num_envs=3, max_cycles=4)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    kept = []
+    for _ in range(9):  # two auto-resets
+        obs, rew, term, trunc, info = env.step(rng.uniform(-1, 1, (3, env.n_agents, 4)))
+        assert rew.base is None and rew.shape == (3, env.n_agents)
+        items = [obs, rew, term, trunc, info["clipped"], info["failure"], info["delivered"],
+                 *(info[k] for k in PER_AGENT_METRICS + SHARED_METRICS),
+                 *info["reward_terms"].values()]
+        kept.append((items, [x.copy() for x in items]))
+    assert kept[3][0][3].all()  # truncated at max_cycles
+    for items, copies in kept:
+        for x, y in zip(items, copies, strict=True):
+            np.testing.assert_array_equal(x, y)
+    env.close()
+
+
 def test_procedural_batch_holds_a_different_instance_per_env():
     env = nmm_envs.make_env("procedural", num_envs=4)
     env.reset(seed=0)
