@@ -25,6 +25,7 @@ import numpy as np
 
 from .baseline_kernel import POLYLINE, SINE, speed_bound, state_point
 from .geometry import formation_node_near, lookahead_flags
+from .outcome import REWARD_TERMS
 from .path_kernel import _advance
 from .reference_kernel import _SERVED, _schedule
 from .score_kernel import ENV_TERMS, _accumulate, _step
@@ -40,9 +41,14 @@ takes whole (one argument instead of one per parameter): sigma_end, T v_s (``nom
 27's gamma and weights, the transform's L, a and b, v_s, the delivery tolerance, the sync
 denominator ``max(2 |E|, 1)``, u_max, the detection range and the number of edges |E|."""
 
-AGENT_ROWS = 13
-"""Rows of the per-agent block (13, B, n) of :func:`compiled_step`: the errors (0-3), the
-internal force (4), the saturation (5) and the reward terms (6-12)."""
+(_END, _NOMINAL, _GAMMA, _W_POS, _W_VEL, _L, _A, _B, _V_S, _TOL, _DENOM, _U_MAX) = (
+    PARAMS.index(k) for k in ("sigma_end", "nominal", "gamma", "w_pos", "w_vel", "tr_L", "tr_a",
+                              "tr_b", "v_s", "tol", "denom", "u_max"))
+
+_FORCE, _SAT, _TERMS = 4, 5, 6
+AGENT_ROWS = _TERMS + len(REWARD_TERMS)
+"""Rows of the per-agent block (AGENT_ROWS, B, n) of :func:`compiled_step`: the errors (0-3),
+the internal force (4), the saturation (5) and the reward terms (from 6, ``REWARD_TERMS``)."""
 
 
 def _kernel_for(kind: int):
@@ -57,9 +63,9 @@ def _kernel_for(kind: int):
                sp, nodes, tangent, ss, ints, env_out, flags, collided
                ):  # pragma: no cover - compiled
         # the blocks' rows (PARAMS, AGENT_ROWS and compiled_step's Returns)
-        end, nominal, gamma, w_pos, w_vel = params[0], params[1], params[2], params[3], params[4]
-        L, a, b, v_s, tol, denom, u_max = (params[5], params[6], params[7], params[8], params[9],
-                                           params[10], params[11])
+        end, nominal, gamma = params[_END], params[_NOMINAL], params[_GAMMA]
+        w_pos, w_vel, L, a, b = params[_W_POS], params[_W_VEL], params[_L], params[_A], params[_B]
+        v_s, tol, denom, u_max = params[_V_S], params[_TOL], params[_DENOM], params[_U_MAX]
         ee_off, base_off, adj, edges = offsets[0], offsets[1], graph[0], graph[1]
         if advance_here:  # else ``sigma`` and ``rate`` hold the update already
             _advance(sigma_k, end, T, nominal, gamma, w_pos, w_vel, nodes_k[0, :, 0, 0],
@@ -81,8 +87,8 @@ def _kernel_for(kind: int):
         _step(xm, xb, vm, vb, nodes[0, :, 0, 0], nodes[0, :, 1, 0], nodes[1, :, 0, 0],
               nodes[1, :, 1, 0], sigma[:, 0], sigma[:, 1], adj, edges, c_bo, c_bb, c_ao,
               internal, actions, clipped, weights, flimit, pose, intact, peak_grasp, ee_off,
-              end_xy, tol, end, term_col, sync, sq, agent[0:4], agent[4], agent[5], agent[6:13],
-              rewards, env, collided, delivered, terminated, failure)
+              end_xy, tol, end, term_col, sync, sq, agent[:_FORCE], agent[_FORCE], agent[_SAT],
+              agent[_TERMS:], rewards, env, collided, delivered, terminated, failure)
         _accumulate(env, denom, u_max, substeps, acc, counts)
         ended = False
         for e in range(B):
@@ -155,8 +161,8 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
     any_ended : bool
         Whether any env terminated or was truncated.
 
-    The outputs are views of a few new arrays per step (rewards and the episode ends on their
-    own): each has the shape and dtype named above.
+    The outputs are views of a few new arrays per step (the rewards an array of their own): each
+    has the shape and dtype named above.
 
     Raises
     ------
@@ -185,8 +191,8 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     E = len(ENV_TERMS)
     served = (sp[0], sp[1], nodes, tangent, ss[0], ss[1], ints[0])
-    score = (agent[0:4], agent[4], agent[5], agent[6:], rewards, env[:E], collided, flags[2],
-             flags[0], ints[1], env[E], flags[1])
+    score = (agent[:_FORCE], agent[_FORCE], agent[_SAT], agent[_TERMS:], rewards, env[:E],
+             collided, flags[2], flags[0], ints[1], env[E], flags[1])
     return served, score, ints[2], ended
 
 

@@ -252,9 +252,9 @@ class TransportTask:
         valid = self.obstacles.valid
         self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
         self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
-        compiled = self.baselines.compiled()  # the compiled step's baseline arguments
-        self._compiled = None if compiled is None else (*compiled[:2],
-                                                        kernel_args(compiled[0], compiled[2]))
+        # the baselines' compiled parameters and the compiled step's arguments of them
+        self._compiled = compiled = self.baselines.compiled()
+        self._kargs = None if compiled is None else kernel_args(compiled[0], compiled[2])
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
         made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
@@ -381,8 +381,8 @@ class TransportTask:
         ob = self.obstacles
         compiled = self.baselines.compiled(rows)
         if compiled is not None:
-            kind, which, params = compiled
-            return compiled_detections(kind, kernel_args(kind, params), which, sigma[:, 1], step,
+            kind, which, _ = compiled
+            return compiled_detections(kind, self._kargs, which, sigma[:, 1], step,
                                        end, self._base_off[rows], self._tr_a[rows],
                                        ob.centre[rows], ob.half[rows], ob.yaw[rows],
                                        ob.radius[rows], valid, self._range[rows], la, H + 1)
@@ -411,7 +411,7 @@ class TransportTask:
             Each env's episode length, steps: an env that reaches it without terminating is
             truncated.
         """
-        compiled = None if self._nodes is None else self.baselines.compiled()
+        compiled = None if self._nodes is None else self._compiled
         if compiled is not None:
             return self._advance_compiled(compiled, prev, new, actions, clipped, max_cycles)
         return self._advance_by_kernel(prev, new, actions, clipped, max_cycles)
@@ -440,7 +440,7 @@ class TransportTask:
                           max_cycles) -> StepOutcome:
         """:meth:`advance` in one compiled call (:func:`~.step_kernel.compiled_step`): the same
         steps, the references built when first read."""
-        kind, which, kargs = self._compiled
+        kind, which, _ = compiled
         T, nodes_k, end = self.T, self._nodes, self._sigma_end
         detect = self._any_obstacle
         if detect:  # the detections need the new sigmas first
@@ -454,7 +454,7 @@ class TransportTask:
         served, score, steps, ended = compiled_step(
             kind, not detect, self._sigma, nodes_k, self._tangent,
             (prev.ee_pos, prev.base_pos, prev.ee_vel, prev.base_vel), T, self._params,
-            self._next_count, near, kargs, which, self._offsets,
+            self._next_count, near, self._kargs, which, self._offsets,
             (new.ee_pos, new.base_pos, new.ee_vel, new.base_vel),
             (c.base_obstacle, c.base_base, c.arm_obstacle), new.internal_force, actions,
             clipped, self._weight_vector, self.grasp_force_limit, new.object_pose,
