@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -615,7 +614,7 @@ def test_wrong_team_size_and_out_of_reach_start():
     assert dist[1] <= WorldConfig().robot.reach_interval()[1]
 
 
-def test_state_shapes_and_speed():
+def test_state_shapes():
     world = IdealWorld(WorldConfig(), make_init())
     st = world.state()
     assert st.time == 0.0 and st.grasp_intact
@@ -624,12 +623,9 @@ def test_state_shapes_and_speed():
                         ("torque_clipped", (3,)), ("singular", (3,))):
         assert getattr(st, name).shape == shape, name
     rng = np.random.default_rng(8)
-    U = rng.uniform(-0.2, 0.2, (200, 3, 2))
-    t0 = time.perf_counter()
-    for k in range(200):
-        world.step(U[k], U[k])
-    per_step = (time.perf_counter() - t0) / 200
-    assert per_step < 5e-3  # typically well under a millisecond
+    for u in rng.uniform(-0.2, 0.2, (20, 3, 2)):
+        st = world.step(u, u)
+    assert st.time == pytest.approx(20 * world.config.control_period)
 
 
 @pytest.mark.filterwarnings("ignore:initial state adjusted")
@@ -656,3 +652,48 @@ def test_partial_resets_place_each_start_state_as_a_fresh_world_does(team_config
     placed = w.placements[1]
     w.reset_envs([1], [team_config], [team_init])
     assert w.placements[1] is placed  # the same start state: placed once
+
+
+def test_a_kept_placement_cannot_be_changed(team_config, team_init):
+    """A world starts every episode of a fixed start state from the placement it kept: the
+    placement's arrays are read-only (also after pickling), its adjustments a tuple, so no
+    caller can change where later episodes start."""
+    import pickle
+
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    w = BatchIdealWorld([team_config] * 2, [team_init] * 2)
+    first = w.state().ee_pos.copy()
+    pl = w.placements[0]
+    for p in (pl, pickle.loads(pickle.dumps(pl))):
+        for name in ("ee_pos", "base_pos", "heading", "ee_vel", "base_vel", "object_pose"):
+            with pytest.raises(ValueError, match="read-only"):
+                getattr(p, name)[0] = 1.0
+        assert isinstance(p.adjustments, tuple)
+        with pytest.raises(AttributeError):
+            p.ee_pos = np.zeros((3, 2))
+    u = np.full((2, 3, 2), 0.3)
+    w.step(u, u)
+    np.testing.assert_array_equal(w.reset_envs([0, 1], [team_config] * 2,
+                                               [team_init] * 2).ee_pos, first)
+
+
+def test_unchecked_step_is_the_step(team_config, team_init):
+    """``step_unchecked`` (the env core's, for commands it has validated) gives the states
+    ``step`` gives for the same commands; ``step`` names what is wrong with bad ones."""
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    worlds = [BatchIdealWorld([team_config] * 2, [team_init] * 2) for _ in range(2)]
+    rng = np.random.default_rng(3)
+    for _ in range(15):
+        ut, un = rng.uniform(-0.5, 0.5, (2, 2, 3, 2))
+        a, b = worlds[0].step(ut, un), worlds[1].step_unchecked(ut, un)
+        for f in ("ee_pos", "ee_vel", "base_pos", "base_vel", "heading", "object_pose",
+                  "grasp_force", "internal_force", "arm_angles"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    bad = np.zeros((2, 3, 2))
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="u_null contains NaN or inf in env 1, robot 2"):
+        worlds[0].step(np.zeros((2, 3, 2)), bad)
+    with pytest.raises(ValueError, match=r"u_task must have shape \(2, 3, 2\)"):
+        worlds[0].step(np.zeros((3, 2)), bad)

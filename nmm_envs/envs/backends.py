@@ -3,7 +3,8 @@
 A backend makes the *world batch* of B envs that the env core steps, and knows how it renders.
 A world batch has ``num_envs``, ``placements`` (one :class:`~nmm_envs.sim.world.InitialPlacement`
 per env), ``reset_envs(index, configs, inits) -> BatchState``,
-``step(u_task (B, n, 2), u_null (B, n, 2)) -> BatchState``, ``state()`` and ``close()``.
+``step(u_task (B, n, 2), u_null (B, n, 2)) -> BatchState``, ``step_unchecked`` (the same for
+commands the caller has validated: float64, finite), ``state()`` and ``close()``.
 
 * ``"ideal"``: :class:`~nmm_envs.sim.ideal_world.BatchIdealWorld`, all envs in one numpy pass;
   renders top-down (:class:`~nmm_envs.render.topdown.TopDownRenderer`).
@@ -47,6 +48,8 @@ class PyBulletBatch:
     def step(self, u_task, u_null) -> BatchState:
         self._states = [w.step(u_task[b], u_null[b]) for b, w in enumerate(self.worlds)]
         return self.state()
+
+    step_unchecked = step  # (each world's step validates its commands anyway)
 
     def state(self) -> BatchState:
         return BatchState.stack(self._states)

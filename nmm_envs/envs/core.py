@@ -234,7 +234,7 @@ class TransportCore:
         _apply_actions(np.ascontiguousarray(raw, dtype=np.float64), self._u_max, applied,
                        clipped, u_task, u_null)
         prev = self.state
-        self.state = self.world.step(u_task, u_null)
+        self.state = self.world.step_unchecked(u_task, u_null)  # finite: clipped actions
         outcome = self.task.advance(prev, self.state, applied, clipped, self._max_cycles)
         self.any_ended = outcome.any_ended
         return outcome, outcome.truncated, clipped

@@ -91,6 +91,8 @@ class PyBulletWorkers:
                 self._states[b] = s
         return self.state()
 
+    step_unchecked = step  # (the workers' worlds validate their commands anyway)
+
     def reset_envs(self, index, configs, inits) -> BatchState:
         index = np.atleast_1d(np.asarray(index, dtype=np.int64))
         W = len(self._owned)

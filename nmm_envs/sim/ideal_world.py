@@ -291,8 +291,14 @@ class BatchIdealWorld:
         if self._closed:
             raise RuntimeError("step() called on a closed BatchIdealWorld")
         shape = (self.num_envs, self.n_robots, 2)
-        u_t = _commands(u_task, shape, "u_task")
-        u_n = _commands(u_null, shape, "u_null")
+        return self.step_unchecked(_commands(u_task, shape, "u_task"),
+                                   _commands(u_null, shape, "u_null"))
+
+    def step_unchecked(self, u_t, u_n) -> BatchState:
+        """:meth:`step` for a caller that has validated the commands: float64 arrays (B, n, 2)
+        of finite entries (the env core's, made from clipped actions)."""
+        if self._closed:
+            raise RuntimeError("step() called on a closed BatchIdealWorld")
         T, S = self._T, self._S
         x_m, v_m, x_b, v_b = self._ee_pos, self._ee_vel, self._base_pos, self._base_vel
         # reach check at the sub-step samples (both outputs are quadratic in time)

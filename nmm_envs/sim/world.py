@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -15,8 +16,13 @@ from .state import TeamState, as_commands
 __all__ = ["World", "InitialPlacement", "place_team", "reset_placement_warnings"]
 
 
+@dataclass(frozen=True, eq=False)
 class InitialPlacement:
     """Where a world actually starts the team, and why it differs from what was asked.
+
+    Immutable (its arrays are read-only copies, also after unpickling): a world keeps the
+    placement of a fixed start and starts every later episode from it, so a changed placement
+    would change those episodes.
 
     Attributes
     ----------
@@ -25,18 +31,29 @@ class InitialPlacement:
     object_pose : ndarray (3,)
         Object pose at start: the least-squares rigid fit of the grasp points to the requested
         EE positions.
-    adjustments : list of str
+    adjustments : tuple of str
         One human-readable line per change made to the request.
     """
 
-    def __init__(self, ee_pos, base_pos, heading, ee_vel, base_vel, object_pose, adjustments):
-        self.ee_pos = ee_pos
-        self.base_pos = base_pos
-        self.heading = heading
-        self.ee_vel = ee_vel
-        self.base_vel = base_vel
-        self.object_pose = object_pose
-        self.adjustments = adjustments
+    ee_pos: np.ndarray
+    base_pos: np.ndarray
+    heading: np.ndarray
+    ee_vel: np.ndarray
+    base_vel: np.ndarray
+    object_pose: np.ndarray
+    adjustments: tuple
+
+    def __post_init__(self) -> None:
+        self.__setstate__(dict(self.__dict__))
+
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            if name == "adjustments":
+                value = tuple(str(line) for line in value)
+            else:
+                value = np.array(value, dtype=np.float64)
+                value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
 
 _WARNED: set = set()
