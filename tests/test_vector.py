@@ -107,6 +107,32 @@ def test_bitwise_determinism_and_seed_sensitivity():
     assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_pickling_keeps_the_batch_and_central_vector_env_arguments():
+    """A pickled batch (or its Gymnasium vector view, from make_vec) is a new batch of the same
+    envs (EzPickle, as the PettingZoo env), picklable also after steps: seeded alike, it
+    repeats the original's episode."""
+    import pickle
+
+    batch = nmm_envs.make_env("example_b", num_envs=2, max_cycles=6, init_noise=0.01)
+    central = gymnasium.make_vec("nmm_envs/CentralExampleA-v0", num_envs=3, max_cycles=6,
+                                 vectorization_mode="vector_entry_point", backend="ideal")
+    for env, shape in ((batch, (2, 3, 4)), (central, (3, 12))):
+        rng = np.random.default_rng(4)
+        actions = rng.uniform(-1, 1, (4,) + shape)
+        first, _ = env.reset(seed=7)
+        runs = [[env.step(a)[:2] for a in actions]]
+        clone = pickle.loads(pickle.dumps(env))  # after steps
+        assert clone.num_envs == env.num_envs and type(clone) is type(env)
+        again, _ = clone.reset(seed=7)
+        np.testing.assert_array_equal(again, first)
+        runs.append([clone.step(a)[:2] for a in actions])
+        for (o1, r1), (o2, r2) in zip(*runs, strict=True):
+            np.testing.assert_array_equal(o1, o2)
+            np.testing.assert_array_equal(r1, r2)
+        env.close()
+        clone.close()
+
+
 def test_step_returns_new_arrays_that_later_steps_leave_alone():
     """What a step hands out (observations, rewards, episode ends, infos) is never written by
     a later step or auto-reset, and the rewards hold their own memory (a rollout kept as a

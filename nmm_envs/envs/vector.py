@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
+from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 
 from ..sim.config import all_finite
@@ -85,8 +86,11 @@ def _numeric(value, name: str) -> np.ndarray:
     return arr.astype(np.float64, copy=False)
 
 
-class BatchTransportEnv:
+class BatchTransportEnv(EzPickle):
     """B cooperative-transport envs stepped together (see the module docstring).
+
+    Pickling keeps the constructor's arguments (Gymnasium's ``EzPickle``, as the PettingZoo
+    env): the copy is a new batch of the same envs, to be reset.
 
     Attributes
     ----------
@@ -107,6 +111,8 @@ class BatchTransportEnv:
 
     def __init__(self, num_envs: int = 1, scenario="example_a", backend: str = "ideal",
                  render_mode=None, workers: int = 0, **kwargs):
+        EzPickle.__init__(self, num_envs=num_envs, scenario=scenario, backend=backend,
+                          render_mode=render_mode, workers=workers, **kwargs)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -200,7 +206,7 @@ class BatchTransportEnv:
         self._closed = True
 
 
-class CentralVectorEnv(gymnasium.vector.VectorEnv):
+class CentralVectorEnv(gymnasium.vector.VectorEnv, EzPickle):
     """The centralised view of B envs as a Gymnasium vector env (joint observation and action).
 
     ``observation_space`` (B, n obs_size), ``action_space`` (B, 4 n) in [-1, 1] (agent i's
@@ -211,6 +217,8 @@ class CentralVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
 
     def __init__(self, num_envs: int = 1, render_mode=None, max_episode_steps=None, **kwargs):
+        EzPickle.__init__(self, num_envs=num_envs, render_mode=render_mode,
+                          max_episode_steps=max_episode_steps, **kwargs)  # (as the batch's)
         kwargs.setdefault("backend", "ideal")
         if max_episode_steps is not None:
             kwargs.setdefault("max_cycles", max_episode_steps)
