@@ -207,6 +207,24 @@ def test_bad_input_names_the_env_index_and_agent():
         env.step(np.zeros((4, 3, 4)))
 
 
+def test_the_core_refuses_non_finite_actions_before_the_world_moves():
+    """The world steps the core's commands unchecked: the core itself refuses a NaN / inf
+    action (env and agent index) and leaves every env where it was."""
+    env = nmm_envs.make_env("example_a", num_envs=2)
+    env.reset(seed=0)
+    env.step(np.zeros((2, 3, 4)))
+    core = env.core
+    state, steps = core.state, core.cycles.copy()
+    for value in (np.nan, np.inf):
+        bad = np.zeros((2, 3, 4))
+        bad[1, 2, 3] = value
+        with pytest.raises(ValueError, match="NaN or inf in env 1, agent 2"):
+            core.step(bad)
+        assert core.state is state and np.array_equal(core.cycles, steps)
+    obs, *_ = env.step(np.zeros((2, 3, 4)))
+    assert np.isfinite(obs).all() and np.array_equal(core.cycles, steps + 1)
+
+
 def test_mixed_team_sizes_in_one_batch_are_refused():
     with pytest.raises(ValueError, match="env 1.*3 robots, the batch has 2"):
         TransportTask([procedural(7, n_robots=2), procedural(0, n_robots=3)])

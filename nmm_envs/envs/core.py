@@ -15,6 +15,7 @@ every reset: env b of a batch seeded s is the single env seeded s + b, across au
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numba
@@ -34,12 +35,16 @@ __all__ = ["CoreConfig", "TransportCore", "check_int"]
 def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no cover - compiled
     """Normalised actions (B, n, 4) clipped to [-1, 1] into ``applied``, the number of clipped
     components per agent into ``clipped`` (B, n), and the commands ``applied * u_max[b]``
-    (m/s^2) split into ``u_task`` (components 0, 1) and ``u_null`` (2, 3)."""
+    (m/s^2) split into ``u_task`` (components 0, 1) and ``u_null`` (2, 3). Returns
+    ``b * n + i`` of the first agent with a NaN or inf component, else -1."""
+    bad = -1
     for b in range(raw.shape[0]):
         for i in range(raw.shape[1]):
             c = 0
             for d in range(4):
                 x = raw[b, i, d]
+                if bad < 0 and not math.isfinite(x):
+                    bad = b * raw.shape[1] + i
                 y = min(max(x, -1.0), 1.0)
                 c += y != x
                 applied[b, i, d] = y
@@ -48,6 +53,7 @@ def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no 
                 else:
                     u_null[b, i, d - 2] = y * u_max[b]
             clipped[b, i] = c
+    return bad
 
 
 @numba.njit(nogil=True)
@@ -227,14 +233,18 @@ class TransportCore:
         return self.obs
 
     def step(self, raw: np.ndarray):
-        """Advance every env with validated actions (B, n, 4); (outcome, truncated, clipped)."""
+        """Advance every env with validated actions (B, n, 4); (outcome, truncated, clipped).
+        A NaN or inf action (which the env APIs refuse first, naming the agent) raises
+        ValueError here before the world moves."""
         B, n = raw.shape[:2]
         applied, clipped = np.empty((B, n, 4)), np.empty((B, n), dtype=np.int64)
         u_task, u_null = np.empty((B, n, 2)), np.empty((B, n, 2))
-        _apply_actions(np.ascontiguousarray(raw, dtype=np.float64), self._u_max, applied,
-                       clipped, u_task, u_null)
+        bad = _apply_actions(np.ascontiguousarray(raw, dtype=np.float64), self._u_max, applied,
+                             clipped, u_task, u_null)
+        if bad >= 0:  # (the env APIs name the agent first; this guards the world's commands)
+            raise ValueError(f"actions contain NaN or inf in env {bad // n}, agent {bad % n}")
         prev = self.state
-        self.state = self.world.step_unchecked(u_task, u_null)  # finite: clipped actions
+        self.state = self.world.step_unchecked(u_task, u_null)  # finite, checked above
         outcome = self.task.advance(prev, self.state, applied, clipped, self._max_cycles)
         self.any_ended = outcome.any_ended
         return outcome, outcome.truncated, clipped
