@@ -697,3 +697,8 @@ def test_unchecked_step_is_the_step(team_config, team_init):
         worlds[0].step(np.zeros((2, 3, 2)), bad)
     with pytest.raises(ValueError, match=r"u_task must have shape \(2, 3, 2\)"):
         worlds[0].step(np.zeros((3, 2)), bad)
+    for w in worlds:
+        w.close()
+        for step in (w.step, w.step_unchecked):
+            with pytest.raises(RuntimeError, match="closed BatchIdealWorld"):
+                step(ut, un)

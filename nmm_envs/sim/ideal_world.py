@@ -288,17 +288,23 @@ class BatchIdealWorld:
     # -- dynamics -----------------------------------------------------------------------------
     def step(self, u_task, u_null) -> BatchState:
         """Hold the commands (B, n, 2) each, m/s^2, for one control period; the new state."""
-        if self._closed:
-            raise RuntimeError("step() called on a closed BatchIdealWorld")
+        self._check_open()
         shape = (self.num_envs, self.n_robots, 2)
-        return self.step_unchecked(_commands(u_task, shape, "u_task"),
-                                   _commands(u_null, shape, "u_null"))
+        return self._advance(_commands(u_task, shape, "u_task"),
+                             _commands(u_null, shape, "u_null"))
 
     def step_unchecked(self, u_t, u_n) -> BatchState:
         """:meth:`step` for a caller that has validated the commands: float64 arrays (B, n, 2)
         of finite entries (the env core's, made from clipped actions)."""
+        self._check_open()
+        return self._advance(u_t, u_n)
+
+    def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError("step() called on a closed BatchIdealWorld")
+
+    def _advance(self, u_t, u_n) -> BatchState:
+        """The period's dynamics for valid commands (either step's)."""
         T, S = self._T, self._S
         x_m, v_m, x_b, v_b = self._ee_pos, self._ee_vel, self._base_pos, self._base_vel
         # reach check at the sub-step samples (both outputs are quadratic in time)
