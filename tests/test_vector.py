@@ -91,6 +91,65 @@ def test_batch_equals_singles_across_auto_resets(case):
     batch.close()
 
 
+def _snapshot(value):
+    """A deep copy of a step's return (arrays, dicts of them, bools)."""
+    if isinstance(value, dict):
+        return {k: _snapshot(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return type(value)(_snapshot(v) for v in value)
+    return value.copy() if isinstance(value, np.ndarray) else value
+
+
+def _assert_unchanged(kept, copy, where):
+    if isinstance(kept, dict):
+        for k in kept:
+            _assert_unchanged(kept[k], copy[k], f"{where}[{k!r}]")
+    elif isinstance(kept, (tuple, list)):
+        for i, (x, y) in enumerate(zip(kept, copy, strict=True)):
+            _assert_unchanged(x, y, f"{where}[{i}]")
+    elif isinstance(kept, np.ndarray):
+        np.testing.assert_array_equal(kept, copy, err_msg=where)
+
+
+def test_staggered_auto_resets_equal_singles_and_change_nothing_handed_out():
+    """Envs that end at different steps (procedural paths of different lengths) are reset one
+    or two at a time inside the step that ends them, rebuilding their rows of that step's
+    observation in place: each env still equals its single env, the final observation's done
+    rows hold the last one (the others are zeros), and no array a step returned earlier --
+    observations, rewards, flags, infos -- changes afterwards."""
+    cfg = ProceduralConfig(n_robots=3, n_obstacles=(0, 0), path_length=(4.0, 6.0),
+                           n_segments=(1, 1), speed=(0.25, 0.25))
+    kwargs = dict(procedural=True, procedural_config=cfg, init_noise=0.02)
+    B, seed, T = 5, 2, 300
+    batch = BatchTransportEnv(num_envs=B, backend="ideal", **kwargs)
+    batch.reset(seed=seed)
+    lengths = batch.core.max_cycles.copy()
+    assert len(set(lengths.tolist())) == B and lengths.max() < T  # every env ends once, apart
+    actions = np.random.default_rng(3).uniform(-1.2, 1.2, (T, B, 3, 4))
+    singles = _run_singles(kwargs, [seed + b for b in range(B)], actions)
+    kept, copies, ended_at = [], [], []
+    for k in range(T):
+        out = batch.step(actions[k])
+        kept.append(out)
+        copies.append(_snapshot(out))
+        obs, _, term, trunc, info = out
+        done = term | trunc
+        if done.any():
+            ended_at.append(k)
+            np.testing.assert_array_equal(info["final_obs"][~done], 0.0)
+        for b, (_, steps) in enumerate(singles):
+            rec = steps[k]
+            assert term[b] == rec["term"] and trunc[b] == rec["trunc"], (k, b)
+            np.testing.assert_allclose(obs[b], rec["obs"], rtol=0, atol=1e-12)
+            if done[b]:
+                np.testing.assert_allclose(info["final_obs"][b], rec["final"], rtol=0,
+                                           atol=1e-12)
+    assert len(ended_at) >= B  # the envs' episodes ended at different steps
+    for k, (x, y) in enumerate(zip(kept, copies, strict=True)):
+        _assert_unchanged(x, y, f"step {k}")
+    batch.close()
+
+
 def test_bitwise_determinism_and_seed_sensitivity():
     def roll(seed):
         env = nmm_envs.make_env("procedural", num_envs=6, init_noise=0.02, max_cycles=30)

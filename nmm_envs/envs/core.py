@@ -214,15 +214,17 @@ class TransportCore:
             self.state = self.world.reset_envs(index, configs, inits)
         self.task.reset_envs(index, scs if procedural else None)
 
-    def observe(self, rows=None) -> np.ndarray:
+    def observe(self, rows=None, in_place: bool = False) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state (a new array).
 
         ``rows`` (ints): only these envs changed since the last call (they were reset): the
-        result is a copy of the last observations with their rows rebuilt.
+        result is a copy of the last observations with their rows rebuilt -- or, with
+        ``in_place``, the last observations themselves with their rows rebuilt (for a caller
+        that owns them: nothing it handed out holds them; no O(B) copy).
         """
         task = self.task
         time_left = _time_left(self.cycles, float(task.T), self._duration)
-        out = None if rows is None else self.obs.copy()
+        out = None if rows is None else (self.obs if in_place else self.obs.copy())
         served = task.served()  # the references' arrays (compiled baselines), not built
         if served is None:
             self.obs = self.layout.build(self.state, task.references, task.obstacles,

@@ -9,7 +9,8 @@ vectorization_mode="vector_entry_point", backend="ideal")``).
 
 Auto-reset follows Gymnasium 1.x's ``AutoresetMode.SAME_STEP``: an env that terminates or
 truncates is reset inside the same ``step``; the returned observation is its new episode's
-first, and ``infos["final_obs"]`` (masked by ``infos["_final_obs"]``, (B,)) holds the last one.
+first, and ``infos["final_obs"]`` (masked by ``infos["_final_obs"]``, (B,)) holds the last one
+(its other rows are zeros).
 ``infos["episode_summary"]`` (a dict of (B,) arrays, masked by ``infos["_episode_summary"]``)
 holds the finished episodes' summaries (keys ``nmm_envs.task.transport.SUMMARY_KEYS``,
 ``failure`` as an index into ``FAILURES``). Step infos are numeric arrays: every per-agent
@@ -172,7 +173,9 @@ class BatchTransportEnv(EzPickle):
         if core.any_ended:
             done = terminated | truncated
             index = np.nonzero(done)[0]
-            infos["final_obs"], infos["_final_obs"] = obs, done
+            final = np.zeros(obs.shape, obs.dtype)  # (zero pages: only its done rows are written)
+            final[index] = obs[index]
+            infos["final_obs"], infos["_final_obs"] = final, done
             rows = [core.task.episode_summary(int(b), bool(outcome.delivered[b]),
                                               int(outcome.failure[b])) for b in index]
             summary = {}
@@ -185,7 +188,7 @@ class BatchTransportEnv(EzPickle):
                 summary[key] = col
             infos["episode_summary"], infos["_episode_summary"] = summary, done
             core.reset_envs(index)
-            obs = core.observe(index)
+            obs = core.observe(index, in_place=True)  # made in this step, handed out nowhere
         return obs, outcome.rewards, terminated, truncated, infos
 
     def render(self):
