@@ -401,8 +401,7 @@ class BatchAgentVecEnv(VecEnv):
             self._returns[e * n : (e + 1) * n] = 0.0
             self._lengths[e] = 0
         self._cut[index] = 0
-        self.env.core.reset_envs(index)
-        return self.env.core.observe(index), cut
+        return self.env.core.restart(index), cut  # (obs: this step's, copied above)
 
     def close(self) -> None:
         self.env.close()

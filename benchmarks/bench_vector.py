@@ -64,17 +64,17 @@ def bytes_per_env(kind: str, B: int) -> float:
 
 def reset_cost(env, repeats: int = 11, seed: int = 0) -> tuple[float, int, int]:
     """(seconds to auto-reset one env, its episode length in steps, its agents) of a built
-    batch: the median of ``repeats`` single-env resets, each right after a step (untimed) and
-    with the observation of the reset env after it, as the auto-reset does (a procedural reset
-    draws a new instance), and the episode's ``max_cycles`` (where random actions end it)."""
+    batch: the median of ``repeats`` single-env auto-resets (``TransportCore.restart``: the
+    reset and the env's rows of the observation), each right after a step (untimed; a
+    procedural reset draws a new instance), and the episode's ``max_cycles`` (where random
+    actions end it)."""
     times, rng = [], np.random.default_rng(seed)
     shape = (env.num_envs, env.n_agents, 4)
     for r in range(repeats):
         env.step(rng.uniform(-1, 1, shape))
         index = [r % env.num_envs]
         start = time.perf_counter()
-        env.core.reset_envs(index)
-        env.core.observe(index)
+        env.core.restart(index)
         times.append(time.perf_counter() - start)
     return statistics.median(times), int(env.core.max_cycles[0]), env.n_agents
 

@@ -214,6 +214,13 @@ class TransportCore:
             self.state = self.world.reset_envs(index, configs, inits)
         self.task.reset_envs(index, scs if procedural else None)
 
+    def restart(self, index) -> np.ndarray:
+        """Auto-reset: start the envs ``index`` again and rebuild their rows of the last
+        observations in place (:meth:`observe` ``in_place``), for a caller that owns those
+        observations (made by its step and handed out nowhere); they are returned."""
+        self.reset_envs(index)
+        return self.observe(np.asarray(index, dtype=np.int64).ravel(), in_place=True)
+
     def observe(self, rows=None, in_place: bool = False) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state (a new array).
 

@@ -187,8 +187,7 @@ class BatchTransportEnv(EzPickle):
                 col[index] = vals
                 summary[key] = col
             infos["episode_summary"], infos["_episode_summary"] = summary, done
-            core.reset_envs(index)
-            obs = core.observe(index, in_place=True)  # made in this step, handed out nowhere
+            obs = core.restart(index)  # (obs: made in this step, handed out nowhere)
         return obs, outcome.rewards, terminated, truncated, infos
 
     def render(self):

@@ -211,12 +211,13 @@ class TransportTask:
         """Start the envs ``index`` again (with new scenarios for them, if given); their
         references follow (:attr:`references`)."""
         index = np.asarray(index, dtype=np.int64).ravel()
-        # every block replaced, never mutated: what was handed out (references, the deferred
-        # pass's arguments) keeps the arrays it had
-        self._params, self._offsets, self._graph = (self._params.copy(), self._offsets.copy(),
-                                                    self._graph.copy())
-        self._bind()
         if scenarios is not None:
+            # every block replaced, never mutated: what was handed out (references, the
+            # deferred pass's arguments) keeps the arrays it had (the envs' scenarios stay
+            # without new ones: so do the blocks and everything made of them)
+            self._params, self._offsets, self._graph = (
+                self._params.copy(), self._offsets.copy(), self._graph.copy())
+            self._bind()
             scenarios = list(scenarios)
             if len(scenarios) != len(index):
                 raise ValueError("reset_envs needs one scenario per env index")
@@ -248,13 +249,14 @@ class TransportTask:
         self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
-        self._denom[:] = np.maximum(2.0 * self._n_edges, 1.0)
-        valid = self.obstacles.valid
-        self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
-        self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
-        # the baselines' compiled parameters and the compiled step's arguments of them
-        self._compiled = compiled = self.baselines.compiled()
-        self._kargs = None if compiled is None else kernel_args(compiled[0], compiled[2])
+        if scenarios is not None:  # (else the scenarios and all made of them stay)
+            self._denom[:] = np.maximum(2.0 * self._n_edges, 1.0)
+            valid = self.obstacles.valid
+            self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
+            self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
+            # the baselines' compiled parameters and the compiled step's arguments of them
+            self._compiled = compiled = self.baselines.compiled()
+            self._kargs = None if compiled is None else kernel_args(compiled[0], compiled[2])
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
         made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
