@@ -702,3 +702,42 @@ def test_unchecked_step_is_the_step(team_config, team_init):
         for step in (w.step, w.step_unchecked):
             with pytest.raises(RuntimeError, match="closed BatchIdealWorld"):
                 step(ut, un)
+
+
+@pytest.mark.parametrize("anchor", [False, True])
+def test_a_reset_with_another_config_rebuilds_what_the_config_decides(anchor, team_init):
+    """A reset keeps what an env's config alone decides (object, grasp points, obstacles)
+    only where the env restarts with the same config: an env restarted with another one, and
+    then with the first again, steps exactly as a fresh world of that config (contacts with its
+    obstacles, object read-out, grasp forces)."""
+    from nmm_envs.sim.config import ObjectParams
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    low = BoxObstacle((2.5, 1.0), (0.2, 0.2), height=0.2)  # in robot 0's base's way
+    tall = BoxObstacle((2.5, -1.0), (0.2, 0.2), height=1.5)  # in robot 2's
+    gp = team_init.ee_pos - team_init.ee_pos.mean(axis=0)  # the fixtures' grasp triangle
+    cfgs = [WorldConfig(obj=ObjectParams(gp, mass=2.0), obstacles=(low,)),
+            WorldConfig(obj=ObjectParams(1.05 * gp, mass=3.0), obstacles=(tall,))]
+    init = team_init  # EEs around (1, 0), bases 0.5 m out: robot 0's at y = 1, robot 2's at -1
+    w = BatchIdealWorld([cfgs[0]] * 3, [init] * 3, anchor_grasps_at_start=anchor)
+    u = np.zeros((3, 3, 2))
+    u[..., 0] = 0.5  # the whole team accelerates along +x into the boxes
+    touched = set()
+    for k in (0, 1, 1, 0):
+        for _ in range(3):
+            w.step(u, u)
+        w.reset_envs([1], [cfgs[k]], [init])
+        fresh = BatchIdealWorld([cfgs[k]], [init], anchor_grasps_at_start=anchor)
+        np.testing.assert_array_equal(w.grasp_points[1], fresh.grasp_points[0])
+        for _ in range(30):
+            s, f = w.step(u, u), fresh.step(u[:1], u[:1])
+            for name in ("base_pos", "heading", "object_pose", "grasp_force", "internal_force",
+                         "arm_angles"):
+                np.testing.assert_array_equal(getattr(s, name)[1], getattr(f, name)[0],
+                                              err_msg=name)
+            for name in ("base_obstacle", "arm_obstacle", "object_obstacle", "substeps"):
+                np.testing.assert_array_equal(getattr(s.contacts, name)[1],
+                                              getattr(f.contacts, name)[0], err_msg=name)
+            touched.update((k, i) for i in np.nonzero(f.contacts.base_obstacle[0]
+                                                      | f.contacts.arm_obstacle[0])[0])
+    assert {(0, 0), (1, 2)} <= touched  # each config's box was met by the robot in its way

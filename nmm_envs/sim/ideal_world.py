@@ -204,6 +204,7 @@ class BatchIdealWorld:
         self.break_force = np.zeros((B, n, 3))
         self.steps = np.zeros(B, dtype=np.int64)
         self.placements = [None] * B
+        self._env_configs = [None] * B  # the WorldConfig each env was last started with
         self._last_placement = None  # (config, init, placement) of the last placement made
         self._out = None
         self.reset_envs(np.arange(B), configs, inits)
@@ -220,13 +221,15 @@ class BatchIdealWorld:
         configs, inits = list(configs), list(inits)
         if not (len(configs) == len(inits) == len(index)):
             raise ValueError("reset_envs needs one config and one initial state per env index")
-        # rows are replaced in copies: read-outs handed out earlier never change
-        copy = lambda a: a.copy()  # noqa: E731
-        for name in ("_ee_pos", "_ee_vel", "_base_pos", "_base_vel", "_heading", "_reach_flag",
-                     "out_of_reach", "grasp_points", "_weight_share", "_obj_box_center",
-                     "_obj_box_half", "_obj_radius", "_intact", "_object_pose", "break_force",
-                     "steps", "_arm_mask", "_object_mask"):
-            setattr(self, name, copy(getattr(self, name)))
+        # rows are replaced in copies: read-outs handed out earlier never change; what an
+        # env's config alone decides stays as it is where every env restarts with its config
+        B = self.num_envs
+        same = all(0 <= b < B and self._env_configs[b] is cfg
+                   for b, cfg in zip(index.tolist(), configs, strict=True))
+        names = _STATE_ROWS + (("grasp_points",) if self.anchor or not same else ()) + (
+            () if same else _CONFIG_ROWS)
+        for name in names:
+            setattr(self, name, getattr(self, name).copy())
         rp = self.config.robot
         placed = {}
         for b, cfg, init in zip(index, configs, inits, strict=True):
@@ -252,17 +255,19 @@ class BatchIdealWorld:
                     self._last_placement = (cfg, init, placed[key])  # (frozen inputs)
             pl = placed[key]
             self.placements[b] = pl
+            self._env_configs[b] = cfg
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
             self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
             self._heading[b] = wrap_angles(pl.heading)
             if self.anchor:
                 self.grasp_points[b] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
-            else:
+            elif not same:
                 self.grasp_points[b] = cfg.obj.grasp_points
-            self._weight_share[b] = cfg.obj.mass * _GRAVITY / self.n_robots
-            self._obj_box_center[b] = cfg.obj.box_center
-            self._obj_box_half[b] = cfg.obj.box_half_extents
-            self._obj_radius[b] = float(np.hypot(*cfg.obj.box_half_extents))
+            if not same:
+                self._weight_share[b] = cfg.obj.mass * _GRAVITY / self.n_robots
+                self._obj_box_center[b] = cfg.obj.box_center
+                self._obj_box_half[b] = cfg.obj.box_half_extents
+                self._obj_radius[b] = float(np.hypot(*cfg.obj.box_half_extents))
             self._intact[b] = True
             self._object_pose[b] = pl.object_pose
             self.break_force[b] = 0.0
@@ -270,12 +275,13 @@ class BatchIdealWorld:
             dist_sq = np.sum((pl.ee_pos - pl.base_pos) ** 2, axis=1)
             self._reach_flag[b] = (dist_sq < self._reach_sq[0]) | (dist_sq > self._reach_sq[1])
             self.out_of_reach[b] = dist_sq > self._max_reach**2
-        self.obstacles.set_many(index, [cfg.obstacles for cfg in configs])
-        h, valid = self.obstacles.height, self.obstacles.valid
-        self._arm_mask = (h[:, None, :] > rp.arm_height - self._arm_radii[None, :, None]) & (
-            valid[:, None, :]
-        )
-        self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
+        if not same:
+            self.obstacles.set_many(index, [cfg.obstacles for cfg in configs])
+            h, valid = self.obstacles.height, self.obstacles.valid
+            self._arm_mask = (h[:, None, :] > rp.arm_height - self._arm_radii[None, :, None]) & (
+                valid[:, None, :]
+            )
+            self._object_mask = (h > rp.arm_height + rp.ee_radius) & valid
         rows = slice(None) if len(index) == self.num_envs or self._out is None else index
         if isinstance(rows, slice):  # cos, sin (B, n, 2), elementwise: the reset rows only
             self._heading_dir = heading_direction(self._heading)
@@ -395,6 +401,14 @@ class BatchIdealWorld:
     def close(self) -> None:
         """Mark the world closed (nothing to release); idempotent."""
         self._closed = True
+
+
+_STATE_ROWS = ("_ee_pos", "_ee_vel", "_base_pos", "_base_vel", "_heading", "_reach_flag",
+               "out_of_reach", "_intact", "_object_pose", "break_force", "steps")
+"""The per-env arrays a reset rewrites (in copies) for every env it starts."""
+_CONFIG_ROWS = ("_weight_share", "_obj_box_center", "_obj_box_half", "_obj_radius")
+"""Those an env's WorldConfig alone decides, rewritten only where an env starts with another
+config (as are the grasp points, unless anchored at the start, and the obstacles' arrays)."""
 
 
 def _set_rows(arr, rows, value):
