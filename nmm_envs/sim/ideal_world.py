@@ -75,6 +75,7 @@ interface.
 from __future__ import annotations
 
 import math
+import weakref
 
 import numba
 import numpy as np
@@ -204,7 +205,9 @@ class BatchIdealWorld:
         self.break_force = np.zeros((B, n, 3))
         self.steps = np.zeros(B, dtype=np.int64)
         self.placements = [None] * B
-        self._env_configs = [None] * B  # the WorldConfig each env was last started with
+        # the WorldConfig each env was last started with, while its caller keeps it (a weak
+        # reference: a batch of drawn scenarios does not hold on to their configs)
+        self._env_configs = [_DEAD] * B
         self._last_placement = None  # (config, init, placement) of the last placement made
         self._out = None
         self.reset_envs(np.arange(B), configs, inits)
@@ -224,7 +227,7 @@ class BatchIdealWorld:
         # rows are replaced in copies: read-outs handed out earlier never change; what an
         # env's config alone decides stays as it is where every env restarts with its config
         B = self.num_envs
-        same = all(0 <= b < B and self._env_configs[b] is cfg
+        same = all(0 <= b < B and self._env_configs[b]() is cfg
                    for b, cfg in zip(index.tolist(), configs, strict=True))
         names = _STATE_ROWS + (("grasp_points",) if self.anchor or not same else ()) + (
             () if same else _CONFIG_ROWS)
@@ -255,7 +258,7 @@ class BatchIdealWorld:
                     self._last_placement = (cfg, init, placed[key])  # (frozen inputs)
             pl = placed[key]
             self.placements[b] = pl
-            self._env_configs[b] = cfg
+            self._env_configs[b] = weakref.ref(cfg)
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
             self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
             self._heading[b] = wrap_angles(pl.heading)
@@ -401,6 +404,10 @@ class BatchIdealWorld:
     def close(self) -> None:
         """Mark the world closed (nothing to release); idempotent."""
         self._closed = True
+
+
+def _DEAD():  # noqa: N802 - a dead weak reference's call (no config yet)
+    return None
 
 
 _STATE_ROWS = ("_ee_pos", "_ee_vel", "_base_pos", "_base_vel", "_heading", "_reach_flag",
