@@ -741,3 +741,36 @@ def test_a_reset_with_another_config_rebuilds_what_the_config_decides(anchor, te
             touched.update((k, i) for i in np.nonzero(f.contacts.base_obstacle[0]
                                                       | f.contacts.arm_obstacle[0])[0])
     assert {(0, 0), (1, 2)} <= touched  # each config's box was met by the robot in its way
+
+
+def test_envs_at_different_times_cross_the_disturbance_window_as_single_worlds():
+    """A batch whose envs were started at different steps (so that only some are inside the
+    disturbance window at a time, each at its own time) gives every env bitwise the states of a
+    single world stepped alike: the window's integrals are those of each env's own time, and
+    zero outside it (the reach check's samples included)."""
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    dist = Disturbance(amplitude=(0.5, -0.2), omega=1.3, phase=0.4, t_start=0.25, t_end=0.93)
+    cfg, init = WorldConfig(disturbance=dist), make_init()
+    B, starts = 4, (0, 3, 5, 11)  # env b restarts at step starts[b]
+    batch = BatchIdealWorld([cfg] * B, [init] * B)
+    singles = [None] * B
+    rng = np.random.default_rng(6)
+    live_counts = set()
+    for k in range(30):
+        for b, k0 in enumerate(starts):
+            if k == k0:
+                batch.reset_envs([b], [cfg], [init])
+                singles[b] = BatchIdealWorld([cfg], [init])
+        t = batch.time
+        live_counts.add(int(((t + cfg.control_period > 0.25) & (t < 0.93)).sum()))
+        ut, un = rng.uniform(-0.3, 0.3, (2, B, 3, 2))
+        s = batch.step(ut, un)
+        for b in range(B):
+            if singles[b] is None:
+                continue
+            one = singles[b].step(ut[b : b + 1], un[b : b + 1])
+            for name in ("ee_pos", "ee_vel", "base_pos", "base_vel", "heading", "singular"):
+                np.testing.assert_array_equal(getattr(s, name)[b], getattr(one, name)[0],
+                                              err_msg=f"{name}, env {b}, step {k}")
+    assert {1, 2, 3} <= live_counts  # some envs inside the window, others not
