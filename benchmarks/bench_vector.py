@@ -14,7 +14,11 @@ natively batched env at B = 1 (arrays in and out): the env's step time vs its
 The windows start with every env at the start of an episode, so few of them end inside a
 window; the ``steady-state`` column adds what a long run pays on top: one auto-reset per env
 per episode (random actions end an episode at its ``max_cycles``), from the measured cost of
-one env's reset in that batch (a procedural reset draws a new instance: tens of ms).
+one env's reset in that batch (a procedural reset draws a new instance: tens of ms). That
+model leaves out what envs at different points of their episodes cost (the branches of the
+per-env loops differ from env to env; ExampleA's disturbance window is crossed by some env at
+every step): the ``example_a_desync`` row measures it, ExampleA after one episode of warm-up
+that spreads the envs' episodes evenly (~B / L of them auto-reset at every step).
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_vector.py [--runs 5] [--batches 1 64 1024 4096]
 
@@ -42,7 +46,7 @@ warnings.filterwarnings("ignore")
 
 
 def _ours(kind: str, B: int):
-    if kind == "example_a":
+    if kind.startswith("example_a"):  # (and example_a_desync)
         return nmm_envs.make_env("example_a", num_envs=B)
     n = int(kind.split("_n")[1])
     cfg = ProceduralConfig(n_robots=n, n_obstacles=(0, 4))
@@ -96,7 +100,21 @@ class _Ours:
         self.rng = np.random.default_rng(0)
         self.shape = (B, self.env.n_agents, 4)
         self.per_step = B * self.env.n_agents
+        if kind.endswith("_desync"):
+            self._desynchronise()
         self.window(0.0)  # warm-up
+
+    def _desynchronise(self) -> None:
+        """One episode of warm-up in which env b is restarted at step ``b L / B``: the envs'
+        episodes are then spread evenly over its L steps, and ~B / L of them end (and
+        auto-reset) at every step, as in a long training run."""
+        core = self.env.core
+        B, L = self.env.num_envs, int(core.max_cycles[0])
+        for k in range(L):
+            self.env.step(self.rng.uniform(-1, 1, self.shape))
+            lo, hi = k * B // L, (k + 1) * B // L
+            if hi > lo:
+                core.restart(np.arange(lo, hi))
 
     def window(self, seconds: float) -> float:
         steps, start = 0, time.perf_counter()
@@ -163,7 +181,8 @@ def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int
     costs = {}
     for k, env in envs.items():
         if k != "vmas":
-            costs[k] = reset_cost(env.env)
+            if not k.endswith("_desync"):  # (measured in its windows)
+                costs[k] = reset_cost(env.env)
             env.close()
     return {k: statistics.median(v) for k, v in vals.items()}, costs
 
@@ -206,7 +225,8 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
-    p.add_argument("--kinds", nargs="+", default=["example_a", "procedural_n5", "procedural_n16"])
+    p.add_argument("--kinds", nargs="+",
+                   default=["example_a", "example_a_desync", "procedural_n5", "procedural_n16"])
     p.add_argument("--max-procedural", type=int, default=1024,
                    help="largest procedural batch (its reset draws B scenarios, ~15-35 ms each)")
     args = p.parse_args(argv)
