@@ -222,6 +222,31 @@ def test_procedural_batch_holds_a_different_instance_per_env():
     assert env.core.task.baselines.mode == "stacked"
 
 
+def test_a_bad_env_index_to_restart_is_refused_before_any_env_changes():
+    """``restart`` / ``reset_envs`` take env indices in 0..B-1: an index out of range (negative
+    ones included) or not an int raises ValueError naming it, before any env's generator or
+    state is touched (the batch then runs on exactly as an untouched one)."""
+    envs = [nmm_envs.make_env("example_a", num_envs=4, init_noise=0.02) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=9)
+    core = envs[0].core
+    for bad, match in (([7], "env index 7 out of range 0..3"),
+                       ([1, -1], "env index -1 out of range 0..3"),
+                       ([1.5], "index must hold env indices")):
+        for call in (core.restart, core.reset_envs):
+            with pytest.raises(ValueError, match=match):
+                call(bad)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        a = rng.uniform(-1, 1, (4, 3, 4))
+        outs = [env.step(a)[0] for env in envs]
+        if k == 2:
+            outs = [env.core.restart([3]) for env in envs]
+        np.testing.assert_array_equal(outs[0], outs[1])
+    for env in envs:
+        env.close()
+
+
 def test_bad_input_names_the_env_index_and_agent():
     env = BatchTransportEnv(num_envs=4)
     with pytest.raises(RuntimeError, match="reset"):

@@ -188,8 +188,9 @@ class TransportCore:
         return sc, init
 
     def reset_envs(self, index) -> None:
-        """Start the envs ``index`` again (drawing from their generators); observations follow."""
-        index = np.asarray(index, dtype=np.int64).ravel()
+        """Start the envs ``index`` again (drawing from their generators); observations follow.
+        ``index``: env indices in 0..B-1 (ValueError otherwise, before any env is touched)."""
+        index = self._env_index(index)
         drawn = [self._draw(int(b)) for b in index]
         scs = [sc for sc, _ in drawn]
         configs = [self._fixed_config if sc is self.config.scenario else sc.world_config()
@@ -218,8 +219,20 @@ class TransportCore:
         """Auto-reset: start the envs ``index`` again and rebuild their rows of the last
         observations in place (:meth:`observe` ``in_place``), for a caller that owns those
         observations (made by its step and handed out nowhere); they are returned."""
+        index = self._env_index(index)
         self.reset_envs(index)
-        return self.observe(np.asarray(index, dtype=np.int64).ravel(), in_place=True)
+        return self.observe(index, in_place=True)
+
+    def _env_index(self, index) -> np.ndarray:
+        """``index`` as int64 env indices (m,), each in 0..B-1 (ValueError naming it otherwise)."""
+        arr = np.asarray(index).ravel()
+        if arr.size and arr.dtype.kind not in "iu":
+            raise ValueError(f"index must hold env indices (ints), got {np.asarray(index)!r}")
+        arr = arr.astype(np.int64)
+        bad = arr[(arr < 0) | (arr >= self.num_envs)]
+        if bad.size:
+            raise ValueError(f"env index {int(bad[0])} out of range 0..{self.num_envs - 1}")
+        return arr
 
     def observe(self, rows=None, in_place: bool = False) -> np.ndarray:
         """Observations (B, n, size), float32, of the current state (a new array).

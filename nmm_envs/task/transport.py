@@ -226,6 +226,13 @@ class TransportTask:
                 self._load(int(b), sc)
             self.obstacles.set_many(index, [sc.obstacles for sc in scenarios])
             self.baselines.set(index, [sc.baseline for sc in scenarios])
+            self._denom[:] = np.maximum(2.0 * self._n_edges, 1.0)
+            valid = self.obstacles.valid
+            self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
+            self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
+            # the baselines' compiled parameters and the compiled step's arguments of them
+            self._compiled = compiled = self.baselines.compiled()
+            self._kargs = None if compiled is None else kernel_args(compiled[0], compiled[2])
         full = len(index) == self.num_envs
         if full:
             B = self.num_envs
@@ -249,14 +256,6 @@ class TransportTask:
         self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
-        if scenarios is not None:  # (else the scenarios and all made of them stay)
-            self._denom[:] = np.maximum(2.0 * self._n_edges, 1.0)
-            valid = self.obstacles.valid
-            self._any_obstacle = bool(valid.shape[1] and valid.any())  # detections to run
-            self._nominal[:] = self.T * self._v_s  # T v_s: sigma per step at the nominal rate
-            # the baselines' compiled parameters and the compiled step's arguments of them
-            self._compiled = compiled = self.baselines.compiled()
-            self._kargs = None if compiled is None else kernel_args(compiled[0], compiled[2])
         rows = _ALL if full or (self._refs is None and self._pending is None) else index
         made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
