@@ -108,6 +108,37 @@ def test_disturbance_integrated_exactly_across_the_window_edges():
     assert np.abs(world.state().ee_vel).max() > 0.05
 
 
+@pytest.mark.parametrize("omega", [1.3, 0.0])
+def test_a_batch_period_of_the_disturbance_is_each_env_own_integrals(omega):
+    # envs before, inside (some sharing a time, some crossing an edge) and after the window
+    dist = Disturbance(amplitude=(0.5, -0.2), omega=omega, phase=0.4, t_start=1.0, t_end=1.55)
+    T, samples = 0.1, np.arange(1, 5) * 0.025
+    t0 = np.array([0.0, 0.95, 1.2, 1.2, 1.2, 0.3, 1.5, 1.55, 1.45, 1.45, 2.0])
+    at, live, dv, dx = dist.period(t0, T, samples)
+    inside = (t0 + T > 1.0) & (t0 < 1.55)
+    np.testing.assert_array_equal(live, np.flatnonzero(inside))
+    for b in range(len(t0)):
+        v, x = dist.integrals(t0[b], T)
+        np.testing.assert_array_equal(dv[b], v)
+        np.testing.assert_array_equal(dx[b], x)
+        if not inside[b]:
+            np.testing.assert_array_equal(dv[b], 0.0)
+    for k, b in enumerate(live):
+        np.testing.assert_array_equal(at[:, k], dist.integrals(t0[b], samples)[1])
+    # the formula itself, against quadrature (incl. the window's edges)
+    for b in range(len(t0)):
+        def w(s, ax):
+            return float(dist.value(s)[ax])
+
+        for ax in range(2):
+            pts = [p for p in (1.0, 1.55) if t0[b] < p < t0[b] + T]
+            ref_v = quad(w, t0[b], t0[b] + T, args=(ax,), points=pts or None, epsabs=1e-15)[0]
+            ref_x = quad(lambda s, ax=ax, b=b: (t0[b] + T - s) * w(s, ax), t0[b], t0[b] + T,
+                         points=pts or None, epsabs=1e-15)[0]
+            assert abs(dv[b, ax] - ref_v) < 1e-13 and abs(dx[b, ax] - ref_x) < 1e-13
+    assert dist.period(np.array([0.0, 0.5, 2.0]), T, samples) is None
+
+
 def test_single_step_crossing_the_window_start_against_quad():
     dist = Disturbance(amplitude=(1.0, -0.7), omega=2.0, t_start=0.04, t_end=10.0)
     world = IdealWorld(WorldConfig(disturbance=dist), make_init(ee_vel=np.full((3, 2), 0.3)))

@@ -88,6 +88,66 @@ class BoxObstacle:
             raise ValueError("BoxObstacle.yaw must be finite and height positive")
 
 
+@numba.njit(nogil=True)
+def _window(t0, dt, t_start, t_end, w, ph, w2):  # pragma: no cover - compiled
+    """The unit disturbance's integrals (``sin(w t + ph)``, :meth:`Disturbance.integrals`)
+    over ``[t0, t0 + dt]`` inside the window: (velocity increment, position increment)."""
+    te = t0 + dt
+    a, b = max(t0, t_start), min(te, t_end)
+    if not b > a:
+        return 0.0, 0.0
+    if w == 0.0:
+        sn = math.sin(ph)
+        return sn * (b - a), sn * ((te - a) ** 2 - (te - b) ** 2) / 2
+    ca, cb = math.cos(w * a + ph), math.cos(w * b + ph)
+    # velocity gained inside [a, b]; position at te: int_a^b (te - s) sin(w s + ph) ds
+    dv = (ca - cb) / w
+    dx = (-(te - b) * cb + (te - a) * ca) / w
+    dx = dx - (math.sin(w * b + ph) - math.sin(w * a + ph)) / w2
+    return dv, dx
+
+
+@numba.njit(nogil=True)
+def _integrals_of(t0, dt, t_start, t_end, w, ph, w2, amp, dv, dx):  # pragma: no cover
+    """:func:`_window` of every pair ``t0[m]``, ``dt[m]`` times the amplitude, into ``dv``,
+    ``dx`` (m, 2)."""
+    for m in range(t0.shape[0]):
+        v, x = _window(t0[m], dt[m], t_start, t_end, w, ph, w2)
+        for d in range(2):
+            dv[m, d], dx[m, d] = v * amp[d], x * amp[d]
+
+
+@numba.njit(nogil=True)
+def _period_of(t0, T, samples, t_start, t_end, w, ph, w2, amp, at, live, dv, dx
+               ):  # pragma: no cover - compiled
+    """:meth:`Disturbance.period` into ``at`` (S, >= L, 2), ``live``, ``dv``, ``dx``;
+    returns L."""
+    L = 0
+    for b in range(t0.shape[0]):
+        t = t0[b]
+        if not (t + T > t_start and t < t_end):
+            for d in range(2):
+                dv[b, d] = dx[b, d] = 0.0 * amp[d]
+            continue
+        if L > 0 and t == t0[live[L - 1]]:  # (envs stepped together share their time)
+            for d in range(2):
+                dv[b, d], dx[b, d] = dv[live[L - 1], d], dx[live[L - 1], d]
+            for j in range(samples.shape[0]):
+                for d in range(2):
+                    at[j, L, d] = at[j, L - 1, d]
+        else:
+            v, x = _window(t, T, t_start, t_end, w, ph, w2)
+            for d in range(2):
+                dv[b, d], dx[b, d] = v * amp[d], x * amp[d]
+            for j in range(samples.shape[0]):
+                x = _window(t, samples[j], t_start, t_end, w, ph, w2)[1]
+                for d in range(2):
+                    at[j, L, d] = x * amp[d]
+        live[L] = b
+        L += 1
+    return L
+
+
 @dataclass(frozen=True)
 class Disturbance:
     """External disturbance on the object: ``w(t) = amplitude * sin(omega t + phase)``.
@@ -119,6 +179,9 @@ class Disturbance:
             return self.amplitude * math.sin(self.omega * t + self.phase)
         return np.zeros(2)
 
+    def _args(self) -> tuple:
+        return self.t_start, self.t_end, self.omega, self.phase, self.omega**2, self.amplitude
+
     def integrals(self, t0, dt):
         """Exact ``int_t0^t0+dt w`` and ``int_t0^t0+dt int_t0^s w`` over the window.
 
@@ -127,25 +190,26 @@ class Disturbance:
         ``dt``, (..., 2) for arrays (they broadcast: one call serves a batch of envs, each at
         its own time).
         """
-        t0 = np.asarray(t0, dtype=float)
-        te = t0 + np.asarray(dt, dtype=float)
-        a, b = np.maximum(t0, self.t_start), np.minimum(te, self.t_end)
-        live = b > a
-        b = np.where(live, b, a)
-        w, ph = self.omega, self.phase
-        if w == 0.0:
-            sin = math.sin(ph)
-            dv = sin * (b - a)
-            dx = sin * ((te - a) ** 2 - (te - b) ** 2) / 2
-        else:
-            ca, cb = np.cos(w * a + ph), np.cos(w * b + ph)
-            # velocity gained inside [a, b]; position at te: int_a^b (te - s) sin(w s + ph) ds
-            dv = (ca - cb) / w
-            dx = (-(te - b) * cb + (te - a) * ca) / w
-            dx = dx - (np.sin(w * b + ph) - np.sin(w * a + ph)) / w**2
-        dv = np.where(live, dv, 0.0)[..., None] * self.amplitude
-        dx = np.where(live, dx, 0.0)[..., None] * self.amplitude
+        t0, dt = np.broadcast_arrays(np.asarray(t0, dtype=float), np.asarray(dt, dtype=float))
+        dv, dx = np.empty(t0.shape + (2,)), np.empty(t0.shape + (2,))
+        _integrals_of(np.ascontiguousarray(t0).reshape(-1), np.ascontiguousarray(dt).reshape(-1),
+                      *self._args(), dv.reshape(-1, 2), dx.reshape(-1, 2))
         return dv, dx
+
+    def period(self, t0: np.ndarray, T: float, samples: np.ndarray):
+        """The integrals of one control period of B envs at times ``t0`` (B,), s.
+
+        Returns None where no env is inside the window during ``[t0, t0 + T)``; else
+        ``(at_samples, live, dv, dx)``: the position integral at the sub-step ``samples``
+        (S,) of the L envs inside, (S, L, 2), their indices ``live`` (L,), and the period's
+        velocity and position increments of every env, (B, 2) each (the formula's zeros,
+        ``0 * amplitude``, for the envs outside). Envs with equal times share one evaluation.
+        """
+        B, S = t0.shape[0], samples.shape[0]
+        at, live = np.empty((S, B, 2)), np.empty(B, dtype=np.int64)
+        dv, dx = np.empty((B, 2)), np.empty((B, 2))
+        L = _period_of(t0, float(T), samples, *self._args(), at, live, dv, dx)
+        return None if L == 0 else (at[:, :L], live[:L], dv, dx)
 
     def key(self) -> tuple:
         """A hashable identity of the disturbance (equal keys: the same w(t))."""

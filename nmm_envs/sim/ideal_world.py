@@ -320,31 +320,18 @@ class BatchIdealWorld:
         # reach check at the sub-step samples (both outputs are quadratic in time)
         s = self._samples
         dist_model = self.config.disturbance
-        t0 = self.time
-        live = dist_pos = None
-        if dist_model is not None:
-            live = (t0 + T > dist_model.t_start) & (t0 < dist_model.t_end)
-            if live.any():
-                # once per distinct time of the envs inside the window (envs stepped together
-                # share theirs); the others' integrals are the formula's zeros (0 * amplitude)
-                t_u, env_t = np.unique(t0[live], return_inverse=True)
-                zero = 0.0 * dist_model.amplitude
-                dist_pos = np.empty((len(s), B, 2))
-                dist_pos[:] = zero
-                dist_pos[:, live] = dist_model.integrals(t_u[None, :], s[:, None])[1][:, env_t]
+        # the window's integrals of the envs inside it (the others': the formula's zeros)
+        dist = None if dist_model is None else dist_model.period(self.time, T, s)
         self._reach_flag, self.out_of_reach = reach_flags(
-            x_m, x_b, v_m, v_b, u_t, u_n, dist_pos, s, self._reach_sq, self._max_reach**2)
+            x_m, x_b, v_m, v_b, u_t, u_n, None if dist is None else dist[:2], s,
+            self._reach_sq, self._max_reach**2)
         # heading over the period (uses the base point's velocity at the start)
         phi, cs = heading_step_with_direction(self._heading.reshape(-1),
                                               self._heading_dir.reshape(-1, 2),
                                               v_b.reshape(-1, 2), u_n.reshape(-1, 2), T, self._d, S)
         self._heading, self._heading_dir = phi.reshape(B, n), cs.reshape(B, n, 2)
         # exact double integrators (new arrays: read-outs handed out earlier never change)
-        dx = dv = _NO_DISTURBANCE
-        if dist_pos is not None:
-            dv, dx = np.empty((B, 2)), np.empty((B, 2))
-            dv[:] = dx[:] = zero
-            dv[live], dx[live] = (a[env_t] for a in dist_model.integrals(t_u, T))
+        dv, dx = (_NO_DISTURBANCE,) * 2 if dist is None else dist[2:]
         new = np.empty((4, B, n, 2))
         _integrate(x_m, v_m, x_b, v_b, u_t, u_n, float(T), dx, dv, new)
         self._ee_pos, self._ee_vel, self._base_pos, self._base_vel = new

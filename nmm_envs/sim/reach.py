@@ -24,8 +24,9 @@ def reach_flags(ee_pos, base_pos, ee_vel, base_vel, u_task, u_null, dist_pos, sa
         X_m, X_b (m) and their velocities (m/s) at the start.
     u_task, u_null : ndarray (B, n, 2)
         The period's commands u_m, u_nb, m/s^2.
-    dist_pos : ndarray (S, B, 2) or None
-        The disturbance's position integral at the samples (m), or None.
+    dist_pos : (ndarray (S, L, 2), ndarray (L,) of int) or None
+        The disturbance's position integral at the samples (m) of the L envs it reaches in
+        the period and their indices (the others': none), or None.
     samples : ndarray (S,)
         Sample times s_j in the period, s.
     reach_sq : (float, float)
@@ -42,15 +43,18 @@ def reach_flags(ee_pos, base_pos, ee_vel, base_vel, u_task, u_null, dist_pos, sa
     flag = np.empty((B, n), dtype=np.bool_)
     out = np.empty((B, n), dtype=np.bool_)
     f = np.ascontiguousarray
-    dist = np.zeros((0, B, 2)) if dist_pos is None else f(dist_pos, float)
+    dist, live = (_NONE, _NO_ENVS) if dist_pos is None else dist_pos
     _kernel(f(ee_pos, float), f(base_pos, float), f(ee_vel, float), f(base_vel, float),
-            f(u_task, float), f(u_null, float), dist, f(samples, float), float(reach_sq[0]),
+            f(u_task, float), f(u_null, float), dist, live, f(samples, float), float(reach_sq[0]),
             float(reach_sq[1]), float(max_reach_sq), flag, out)
     return flag, out
 
 
+_NONE, _NO_ENVS = np.zeros((0, 0, 2)), np.zeros(0, dtype=np.int64)
+
+
 @numba.njit(nogil=True)
-def _kernel(x_m, x_b, v_m, v_b, u_m, u_b, dist, samples, lo, hi, top, flag, out
+def _kernel(x_m, x_b, v_m, v_b, u_m, u_b, dist, live, samples, lo, hi, top, flag, out
             ):  # pragma: no cover - compiled
     B, n = x_m.shape[0], x_m.shape[1]
     N = B * n
@@ -66,19 +70,19 @@ def _kernel(x_m, x_b, v_m, v_b, u_m, u_b, dist, samples, lo, hi, top, flag, out
             vx[m], vy[m] = v_m[b, i, 0] - v_b[b, i, 0], v_m[b, i, 1] - v_b[b, i, 1]
             ax[m], ay[m] = u_m[b, i, 0] - u_b[b, i, 0], u_m[b, i, 1] - u_b[b, i, 1]
     smallest, largest = np.full(N, np.inf), np.full(N, -np.inf)
-    live = dist.shape[0] > 0
-    dx, dy = np.zeros(N), np.zeros(N)
+    any_live = live.shape[0] > 0
+    dx, dy = np.zeros(N), np.zeros(N)  # (zero for the envs the disturbance does not reach)
     for j in range(samples.shape[0]):
         s = samples[j]
         h = s * s / 2.0
-        if live:  # the disturbance's offset of every robot's env at this sample
-            for b in range(B):
-                for i in range(n):
-                    dx[b * n + i], dy[b * n + i] = dist[j, b, 0], dist[j, b, 1]
+        for k in range(live.shape[0]):  # the disturbance's offset of its envs at this sample
+            b = live[k]
+            for i in range(n):
+                dx[b * n + i], dy[b * n + i] = dist[j, k, 0], dist[j, k, 1]
         for m in range(N):
             x = px[m] + vx[m] * s + ax[m] * h
             y = py[m] + vy[m] * s + ay[m] * h
-            if live:
+            if any_live:  # (+0: the squared distance below is that of no offset)
                 x += dx[m]
                 y += dy[m]
             d2 = x * x + y * y
