@@ -117,6 +117,7 @@ def test_a_batch_period_of_the_disturbance_is_each_env_own_integrals(omega):
     at, live, dv, dx = dist.period(t0, T, samples)
     inside = (t0 + T > 1.0) & (t0 < 1.55)
     np.testing.assert_array_equal(live, np.flatnonzero(inside))
+    assert at.shape == (len(live), len(samples), 2) and at.flags.c_contiguous
     for b in range(len(t0)):
         v, x = dist.integrals(t0[b], T)
         np.testing.assert_array_equal(dv[b], v)
@@ -124,7 +125,7 @@ def test_a_batch_period_of_the_disturbance_is_each_env_own_integrals(omega):
         if not inside[b]:
             np.testing.assert_array_equal(dv[b], 0.0)
     for k, b in enumerate(live):
-        np.testing.assert_array_equal(at[:, k], dist.integrals(t0[b], samples)[1])
+        np.testing.assert_array_equal(at[k], dist.integrals(t0[b], samples)[1])
     # the formula itself, against quadrature (incl. the window's edges)
     for b in range(len(t0)):
         def w(s, ax):

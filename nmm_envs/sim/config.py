@@ -120,7 +120,7 @@ def _integrals_of(t0, dt, t_start, t_end, w, ph, w2, amp, dv, dx):  # pragma: no
 @numba.njit(nogil=True)
 def _period_of(t0, T, samples, t_start, t_end, w, ph, w2, amp, at, live, dv, dx
                ):  # pragma: no cover - compiled
-    """:meth:`Disturbance.period` into ``at`` (S, >= L, 2), ``live``, ``dv``, ``dx``;
+    """:meth:`Disturbance.period` into ``at`` (>= L, S, 2), ``live``, ``dv``, ``dx``;
     returns L."""
     L = 0
     for b in range(t0.shape[0]):
@@ -134,7 +134,7 @@ def _period_of(t0, T, samples, t_start, t_end, w, ph, w2, amp, at, live, dv, dx
                 dv[b, d], dx[b, d] = dv[live[L - 1], d], dx[live[L - 1], d]
             for j in range(samples.shape[0]):
                 for d in range(2):
-                    at[j, L, d] = at[j, L - 1, d]
+                    at[L, j, d] = at[L - 1, j, d]
         else:
             v, x = _window(t, T, t_start, t_end, w, ph, w2)
             for d in range(2):
@@ -142,7 +142,7 @@ def _period_of(t0, T, samples, t_start, t_end, w, ph, w2, amp, at, live, dv, dx
             for j in range(samples.shape[0]):
                 x = _window(t, samples[j], t_start, t_end, w, ph, w2)[1]
                 for d in range(2):
-                    at[j, L, d] = x * amp[d]
+                    at[L, j, d] = x * amp[d]
         live[L] = b
         L += 1
     return L
@@ -201,15 +201,16 @@ class Disturbance:
 
         Returns None where no env is inside the window during ``[t0, t0 + T)``; else
         ``(at_samples, live, dv, dx)``: the position integral at the sub-step ``samples``
-        (S,) of the L envs inside, (S, L, 2), their indices ``live`` (L,), and the period's
+        (S,) of the L envs inside, (L, S, 2) (C-contiguous: one compiled reach check for
+        every L), their indices ``live`` (L,), and the period's
         velocity and position increments of every env, (B, 2) each (the formula's zeros,
         ``0 * amplitude``, for the envs outside). Envs with equal times share one evaluation.
         """
         B, S = t0.shape[0], samples.shape[0]
-        at, live = np.empty((S, B, 2)), np.empty(B, dtype=np.int64)
+        at, live = np.empty((B, S, 2)), np.empty(B, dtype=np.int64)
         dv, dx = np.empty((B, 2)), np.empty((B, 2))
         L = _period_of(t0, float(T), samples, *self._args(), at, live, dv, dx)
-        return None if L == 0 else (at[:, :L], live[:L], dv, dx)
+        return None if L == 0 else (at[:L], live[:L], dv, dx)
 
     def key(self) -> tuple:
         """A hashable identity of the disturbance (equal keys: the same w(t))."""

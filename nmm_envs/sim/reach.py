@@ -24,7 +24,7 @@ def reach_flags(ee_pos, base_pos, ee_vel, base_vel, u_task, u_null, dist_pos, sa
         X_m, X_b (m) and their velocities (m/s) at the start.
     u_task, u_null : ndarray (B, n, 2)
         The period's commands u_m, u_nb, m/s^2.
-    dist_pos : (ndarray (S, L, 2), ndarray (L,) of int) or None
+    dist_pos : (ndarray (L, S, 2), ndarray (L,) of int) or None
         The disturbance's position integral at the samples (m) of the L envs it reaches in
         the period and their indices (the others': none), or None.
     samples : ndarray (S,)
@@ -50,7 +50,8 @@ def reach_flags(ee_pos, base_pos, ee_vel, base_vel, u_task, u_null, dist_pos, sa
     return flag, out
 
 
-_NONE, _NO_ENVS = np.zeros((0, 0, 2)), np.zeros(0, dtype=np.int64)
+_NONE, _NO_ENVS = np.zeros((0, 0, 2)), np.zeros(0, dtype=np.int64)  # (C-contiguous, as a
+# period's: one compilation)
 
 
 @numba.njit(nogil=True)
@@ -78,7 +79,7 @@ def _kernel(x_m, x_b, v_m, v_b, u_m, u_b, dist, live, samples, lo, hi, top, flag
         for k in range(live.shape[0]):  # the disturbance's offset of its envs at this sample
             b = live[k]
             for i in range(n):
-                dx[b * n + i], dy[b * n + i] = dist[j, k, 0], dist[j, k, 1]
+                dx[b * n + i], dy[b * n + i] = dist[k, j, 0], dist[k, j, 1]
         for m in range(N):
             x = px[m] + vx[m] * s + ax[m] * h
             y = py[m] + vy[m] * s + ay[m] * h
