@@ -140,6 +140,19 @@ def test_a_batch_period_of_the_disturbance_is_each_env_own_integrals(omega):
     assert dist.period(np.array([0.0, 0.5, 2.0]), T, samples) is None
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(amplitude=(np.nan, 0.0)), "Disturbance.amplitude contains NaN"),
+    (dict(amplitude=(1.0, 0.0, 0.0)), r"Disturbance.amplitude must have shape \(2,\)"),
+    (dict(amplitude=(1.0, 0.0), omega=math.inf), "omega and phase must be finite"),
+    (dict(amplitude=(1.0, 0.0), phase=math.nan), "omega and phase must be finite"),
+    (dict(amplitude=(1.0, 0.0), t_start=2.0, t_end=1.0), r"window \[2.0, 1.0\) is invalid"),
+    (dict(amplitude=(1.0, 0.0), t_start=math.nan), "window .* is invalid"),
+])
+def test_a_bad_disturbance_is_refused_naming_the_field(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Disturbance(**kwargs)
+
+
 def test_single_step_crossing_the_window_start_against_quad():
     dist = Disturbance(amplitude=(1.0, -0.7), omega=2.0, t_start=0.04, t_end=10.0)
     world = IdealWorld(WorldConfig(disturbance=dist), make_init(ee_vel=np.full((3, 2), 0.3)))
