@@ -562,10 +562,14 @@ def test_one_call_task_step_equals_the_step_kernel_by_kernel(family):
     np.testing.assert_array_equal(t0._acc_rows, t1._acc_rows)
     np.testing.assert_array_equal(t0._count_rows, t1._count_rows)
     # the observation from the references' arrays equals the one from the references
-    core, time_left = envs[0].core, np.linspace(0.0, 1.0, 4)
-    args = (core.task.obstacles, core.task.adjacency, time_left)
-    np.testing.assert_array_equal(
-        core.layout.build(core.state, core.task.references, *args),
-        core.layout.build_served(core.state, core.task.served(), *args))
+    core = envs[0].core  # a clock whose time_left is 1, 2/3, 1/3 and 0
+    args = (core.task.obstacles, core.task.adjacency,
+            (np.arange(4), 0.5, np.full(4, 1.5)))
+    built = core.layout.build(core.state, core.task.references, *args)
+    np.testing.assert_array_equal(built,
+                                  core.layout.build_served(core.state, core.task.served(), *args))
+    left = core.layout.unpack(built)["time_left"][..., 0]  # (B, n)
+    np.testing.assert_allclose(left, np.repeat([[1.0], [2 / 3], [1 / 3], [0.0]], core.n, 1),
+                               atol=1e-7)
     for env in envs:
         env.close()

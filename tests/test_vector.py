@@ -358,7 +358,8 @@ def test_observation_of_reset_rows_equals_a_full_rebuild(kwargs):
     assert core.task.obstacles.valid.any() or kwargs["scenario"] == "example_b"
     with pytest.raises(ValueError, match="out must be a float32 array"):
         core.layout.build_served(core.state, core.task.served(), core.task.obstacles,
-                                 core.task.adjacency, np.ones(6), rows=[0], out=None)
+                                 core.task.adjacency, (core.cycles, 0.1, np.ones(6)), rows=[0],
+                                 out=None)
     env.close()
 
 

@@ -56,15 +56,6 @@ def _apply_actions(raw, u_max, applied, clipped, u_task, u_null):  # pragma: no 
     return bad
 
 
-@numba.njit(nogil=True)
-def _time_left(cycles, T, duration):  # pragma: no cover - compiled
-    """``max(0, 1 - cycles T / duration)`` (B,): the remaining fraction of the duration."""
-    out = np.empty(cycles.shape[0])
-    for b in range(cycles.shape[0]):
-        out[b] = max(0.0, 1.0 - cycles[b] * T / duration[b])
-    return out
-
-
 def check_int(name: str, value, low: int, allow_none: bool = False):
     """``value`` as an int >= low (ValueError/TypeError naming ``name`` otherwise)."""
     if value is None and allow_none:
@@ -243,15 +234,15 @@ class TransportCore:
         that owns them: nothing it handed out holds them; no O(B) copy).
         """
         task = self.task
-        time_left = _time_left(self.cycles, float(task.T), self._duration)
+        clock = (self.cycles, float(task.T), self._duration)
         out = None if rows is None else (self.obs if in_place else self.obs.copy())
         served = task.served()  # the references' arrays (compiled baselines), not built
         if served is None:
             self.obs = self.layout.build(self.state, task.references, task.obstacles,
-                                         task.adjacency, time_left, rows, out)
+                                         task.adjacency, clock, rows, out)
         else:
             self.obs = self.layout.build_served(self.state, served, task.obstacles,
-                                                task.adjacency, time_left, rows, out)
+                                                task.adjacency, clock, rows, out)
         return self.obs
 
     def step(self, raw: np.ndarray):

@@ -139,8 +139,7 @@ class ObservationLayout:
         }
 
     def build(self, s: BatchState, refs: References, obstacles: PaddedObstacles,
-              adjacency: np.ndarray, time_left: np.ndarray, rows=None,
-              out=None) -> np.ndarray:
+              adjacency: np.ndarray, clock: tuple, rows=None, out=None) -> np.ndarray:
         """Observations of all agents of B envs, shape (B, n, size), float32.
 
         Parameters
@@ -151,7 +150,10 @@ class ObservationLayout:
         obstacles : PaddedObstacles
             Every env's obstacles (padded).
         adjacency : ndarray (B, n, n) of bool
-        time_left : ndarray (B,)
+        clock : tuple
+            ``(cycles (B,) int, T, duration (B,))``: every env's steps so far, the control
+            period (s) and the nominal duration (s), whose ``time_left`` field is
+            :func:`time_left` of them.
         rows, out : ndarray (R,) of int and ndarray (B, n, size) of float32, optional
             Write only the envs ``rows`` into ``out`` (a copy of the last observation: an env's
             observation depends on its own state only) and return it. Default: every env, into
@@ -161,21 +163,23 @@ class ObservationLayout:
         e, b, ep, bp = refs.ee, refs.base, refs.ee_preview, refs.base_preview
         _fill(out, rows, self._starts, *own, _f64(e.pos), _f64(e.vel), _f64(e.acc), _f64(ep.pos),
               _f64(ep.vel), _f64(b.pos), _f64(b.vel), _f64(b.acc), _f64(bp.pos), _f64(bp.vel),
-              _f64(refs.sigma_ee), _f64(refs.sigma_base), _f64(refs.scale), _f64(time_left),
+              _f64(refs.sigma_ee), _f64(refs.sigma_base), _f64(refs.scale), time_left(*clock),
               *nb, *tail)
         return self._obstacles(out, rows, s, obstacles)
 
     def build_served(self, s: BatchState, served: tuple, obstacles: PaddedObstacles,
-                     adjacency: np.ndarray, time_left: np.ndarray, rows=None,
-                     out=None) -> np.ndarray:
+                     adjacency: np.ndarray, clock: tuple, rows=None, out=None) -> np.ndarray:
         """:meth:`build` from the arrays of the task's references ``(nodes, sigma, scale)``
         (:meth:`~nmm_envs.task.transport.TransportTask.served`) instead of its
-        :class:`References`: the same observations, without building the references (``rows``,
-        ``out``: as there)."""
+        :class:`References`: the same observations, without building the references, in one
+        compiled call (``clock``, ``rows``, ``out``: as there)."""
         out, rows, own, nb, tail = self._inputs(s, adjacency, rows, out)
         nodes, sigma, scale = served
-        _fill_served(out, rows, self._starts, *own, nodes, sigma, scale, time_left, *nb, *tail)
-        return self._obstacles(out, rows, s, obstacles)
+        ob = obstacles  # (float64 and bool arrays by construction)
+        _observe_served(out, rows, self._starts, *own, nodes, sigma, scale, *clock, *nb, *tail,
+                        self.slices["obstacles"].start, self.K, ob.centre, ob.half, ob.yaw,
+                        ob.valid)
+        return out
 
     def _inputs(self, s: BatchState, adjacency: np.ndarray, rows, out):
         """The output array, the rows to fill and the state's and the neighbour slots'
@@ -239,6 +243,17 @@ _NO_DIRECTION = np.zeros((1, 1, 2))
 
 def _f64(a, dtype=np.float64):  # strided views pass as they are (no copies)
     return np.asarray(a, dtype=dtype)
+
+
+@numba.njit(nogil=True)
+def time_left(cycles, T, duration):  # pragma: no cover - compiled
+    """The ``time_left`` field (B,): ``max(0, 1 - cycles T / duration)``, the remaining
+    fraction of each env's nominal duration (``cycles`` (B,) steps so far, ``T`` the control
+    period and ``duration`` (B,) the nominal duration, s)."""
+    out = np.empty(cycles.shape[0])
+    for b in range(cycles.shape[0]):
+        out[b] = max(0.0, 1.0 - cycles[b] * T / duration[b])
+    return out
 
 
 @numba.njit(nogil=True)
@@ -373,3 +388,19 @@ def _fill_served(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading,
           nodes[1, :, 0, 1:], nodes[0, :, 1, 0], nodes[1, :, 1, 0], nodes[2, :, 1, 0],
           nodes[0, :, 1, 1:], nodes[1, :, 1, 1:], sigma[:, 0], sigma[:, 1], scale,
           time_left, nb_idx, nb_mask, by_graph, obj_pose, obj_vel, internal, grasp_force, intact)
+
+
+@numba.njit(nogil=True)
+def _observe_served(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir,
+                    arm, nodes, sigma, scale, cycles, T, duration, nb_idx, nb_mask, by_graph,
+                    obj_pose, obj_vel, internal, grasp_force, intact, ob_start, k, centre, half,
+                    yaw, valid):  # pragma: no cover - compiled
+    """:meth:`ObservationLayout.build_served` in one call: :func:`_fill_served` with the
+    ``time_left`` of the clock ``(cycles, T, duration)``, then the ``obstacles`` field (the
+    ``k`` slots at ``ob_start``: :func:`_obstacle_slots` of the base points; none filled when
+    no box is valid)."""
+    _fill_served(out, rows, starts, ee_pos, ee_vel, base_pos, base_vel, heading, hdir, has_dir,
+                 arm, nodes, sigma, scale, time_left(cycles, T, duration), nb_idx, nb_mask,
+                 by_graph, obj_pose, obj_vel, internal, grasp_force, intact)
+    if k > 0:
+        _obstacle_slots(out, rows, ob_start, k, base_pos, centre, half, yaw, valid)
