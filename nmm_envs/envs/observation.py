@@ -269,10 +269,11 @@ def _obstacle_slots(out, rows, start, k, points, centre, half, yaw, valid
         b = rows[r]
         for i in range(n):
             px, py = points[b, i, 0], points[b, i, 1]
-            for j in range(K):
+            for j in range(K):  # (a padding box's distance is never read)
                 taken[j] = not valid[b, j]
-                dist[j] = box_distance(px, py, centre[b, j, 0], centre[b, j, 1], half[b, j, 0],
-                                       half[b, j, 1], yaw[b, j])
+                if valid[b, j]:
+                    dist[j] = box_distance(px, py, centre[b, j, 0], centre[b, j, 1],
+                                           half[b, j, 0], half[b, j, 1], yaw[b, j])
             for m in range(min(k, K)):
                 best = -1
                 for j in range(K):  # the smallest remaining distance, lowest index first
