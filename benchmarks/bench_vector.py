@@ -9,7 +9,8 @@ installed (``pip install vmas``), VMAS's ``transport`` scenario with 3 agents at
 (``torch.set_num_threads(1)``, CPU). Also the single-env (B = 1) overhead of the env layer
 over its world, for the PettingZoo env (``ExampleA-v0``: per-agent dicts in and out) and for the
 natively batched env at B = 1 (arrays in and out): the env's step time vs its
-``BatchIdealWorld.step`` alone with the same (zero) commands, timed in alternating windows.
+``BatchIdealWorld.step`` alone with the same (zero) commands, timed in alternating windows
+(``layer_timing.py``, which ``bench_env.py`` shares).
 
 The windows start with every env at the start of an episode, so few of them end inside a
 window; the ``steady-state`` column adds what a long run pays on top: one auto-reset per env
@@ -36,10 +37,10 @@ import tracemalloc
 import warnings
 
 import numpy as np
+from layer_timing import APIS, layer_overhead
 from tqdm import tqdm
 
 import nmm_envs
-from nmm_envs.envs.coop_transport import CoopTransportEnv
 from nmm_envs.task.procedural import ProceduralConfig
 
 warnings.filterwarnings("ignore")
@@ -187,45 +188,6 @@ def time_batch(kinds, B: int, seconds: float, runs: int, max_procedural: int
     return {k: statistics.median(v) for k, v in vals.items()}, costs
 
 
-def _per_step(step, args: tuple, steps: int, warm: int = 20) -> float:
-    """Seconds per call of ``step(*args)`` over ``steps`` calls after ``warm`` untimed ones."""
-    for _ in range(warm):  # (the kernels compile at their first call)
-        step(*args)
-    start = time.perf_counter()
-    for _ in range(steps):
-        step(*args)
-    return (time.perf_counter() - start) / steps
-
-
-def single_env_overhead(steps: int = 150, api: str = "pettingzoo", rounds: int = 9) -> float:
-    """(env step - world step) / world step at B = 1 (``api``: "pettingzoo" or "batch"): the
-    median over ``rounds`` rounds, each a window of env steps and then one of world steps.
-
-    Both windows time the same steps of an episode (20 .. 20 + ``steps`` after a reset: the
-    world's cost depends on the episode time, its disturbance window is at 50-55 s in ExampleA)
-    and they alternate, so that the machine's load swings fall on both alike.
-    """
-    if api == "pettingzoo":
-        env = CoopTransportEnv("example_a", backend="ideal", action_format="flat")
-        env.reset(seed=0)
-        action = {a: np.zeros(4, np.float32) for a in env.agents}
-    else:
-        env = nmm_envs.make_env("example_a", num_envs=1)
-        action = np.zeros((1, env.n_agents, 4))
-    bare = nmm_envs.make_env("example_a", num_envs=1)  # its world: the same scenario's, B = 1
-    u = np.zeros((1, bare.n_agents, 2))
-    ratios = []
-    for _ in range(rounds):
-        env.reset(seed=0)
-        t_env = _per_step(env.step, (action,), steps)
-        bare.reset(seed=0)  # a new world at the episode's start
-        t_world = _per_step(bare.core.world.step, (u, u), steps)
-        ratios.append((t_env - t_world) / t_world)
-    env.close()
-    bare.close()
-    return statistics.median(ratios)
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5)
@@ -255,8 +217,8 @@ def main(argv=None) -> None:
         print(f"{kind} B={B}: one env's auto-reset {1e3 * reset_s:.1f} ms, episodes of {length} "
               "steps (steady-state: every env resetting once per episode)")
     print()
-    for api in ("pettingzoo", "batch"):
-        over = statistics.median(single_env_overhead(api=api) for _ in range(args.runs))
+    for api in APIS:
+        over = statistics.median(layer_overhead(api=api).overhead for _ in range(args.runs))
         print(f"single env (B=1) env-layer overhead over its world, {api} API: {100 * over:.0f}%")
 
 
