@@ -124,14 +124,14 @@ def layer_breakdown(steps: int = 150, rounds: int = 20) -> dict[str, float]:
     """Microseconds per step of the batched env's layer at B = 1, by part (ideal backend).
 
     The parts are timed by wrapping the calls of one env (each wrap adds ~0.1-0.2 us), and the
-    two compiled kernels of the task's step and the observation are replayed with their last
-    arguments: in full, and through an empty compiled function of the same arguments (what
-    passing them costs; replayed alone, with the caches hot, a kernel runs faster than
-    inside the step, where the world's step runs between its calls). Keys: ``step`` (the
-    env's step), ``world``, ``task`` (its step), ``task kernel`` / ``task kernel: arguments``,
-    ``observe``, ``observation kernel`` / ``observation kernel: arguments``, ``action parse``,
-    ``action clip``, ``rest`` (the env's step minus world, task, observe, action parse and
-    clip: infos, outcome, Python glue).
+    two compiled kernels of the task's step and the observation are also replayed alone with
+    their last arguments: in full, and through an empty compiled function of the same
+    arguments (what passing them costs). Alone, with the caches hot, a kernel runs faster
+    than in the step, where the world's step runs between its calls. Keys: ``step`` (the
+    env's step), ``world``, ``task`` (its step), ``observe``, ``action parse``, ``action
+    clip``, ``rest`` (the env's step minus world, task, observe, action parse and clip:
+    infos, outcome, Python glue), and for K in ``task kernel`` and ``observation kernel``:
+    ``K, in the step``, ``K, alone`` and ``K, alone: arguments``.
     """
     from nmm_envs.envs import core as core_m
     from nmm_envs.envs import observation as obs_m
@@ -148,9 +148,11 @@ def layer_breakdown(steps: int = 150, rounds: int = 20) -> dict[str, float]:
     world_step = BatchIdealWorld.step_unchecked
 
     def recording(name, fn):
+        timed = clock.wrap(f"{name}, in the step", fn)
+
         def rec(*args):
             seen[name] = (fn, args)
-            return fn(*args)
+            return timed(*args)
         return rec
 
     env = nmm_envs.make_env("example_a", num_envs=1)
@@ -183,8 +185,9 @@ def layer_breakdown(steps: int = 150, rounds: int = 20) -> dict[str, float]:
     out["rest"] = out["step"] - sum(out[k] for k in ("world", "task", "observe", "action parse",
                                                      "action clip"))
     for name, (fn, args) in seen.items():
-        out[name] = 1e6 * min(per_step(fn, args, 20000) for _ in range(5))
-        out[f"{name}: arguments"] = 1e6 * min(per_step(_passing, args, 20000) for _ in range(5))
+        out[f"{name}, alone"] = 1e6 * min(per_step(fn, args, 20000) for _ in range(5))
+        out[f"{name}, alone: arguments"] = 1e6 * min(per_step(_passing, args, 20000)
+                                                     for _ in range(5))
     return out
 
 
