@@ -467,6 +467,7 @@ def test_compiled_contacts_equal_a_direct_evaluation(arm):
     # no obstacles at all: only the bases can touch
     w.obstacles.__init__(w.num_envs)
     w._arm_mask, w._object_mask = w._arm_mask[..., :0], w._object_mask[:, :0]
+    w._geometry = None  # (the contacts' geometry is kept between resets: edited here by hand)
     st = readout_kernel.derive(w, slice(None))
     c = batch_contacts(w, slice(None), st["axle_pos"], w._heading, w._heading_dir,
                        st["arm_angles"], w._ee_pos, w._base_pos, st["object_pose"], w._intact)

@@ -20,7 +20,7 @@ from .batch_state import BatchContacts
 from .config import BoxObstacle
 from .geometry2d import rect_gap_one, segment_rect_distance_one
 
-__all__ = ["PaddedObstacles", "batch_contacts", "readonly"]
+__all__ = ["PaddedObstacles", "batch_contacts", "contact_geometry", "readonly"]
 
 _FAR = 1e9  # centre of a padding box: never near anything
 
@@ -107,7 +107,8 @@ def batch_contacts(w, rows, axle, phi, direction, arm, ee_pos, base_pos, obj_pos
     Parameters
     ----------
     w : BatchIdealWorld
-        Supplies the static geometry (footprint, arm radii and links, object boxes, obstacles).
+        Supplies the static geometry (footprint, arm radii and links, object boxes, obstacles)
+        through its ``contact_geometry()`` (:func:`contact_geometry`, kept between resets).
     rows : slice or ndarray of int
         Which envs (R of them) the state arrays below belong to.
     axle, ee_pos, base_pos : ndarray (R, n, 2)
@@ -125,7 +126,6 @@ def batch_contacts(w, rows, axle, phi, direction, arm, ee_pos, base_pos, obj_pos
     R, n = phi.shape
     index = (np.arange(w.num_envs)[rows] if isinstance(rows, slice)
              else np.asarray(rows, dtype=np.int64))
-    ob = w.obstacles
     base_obstacle = np.zeros((R, n), dtype=bool)
     base_base = np.zeros((R, n), dtype=bool)
     arm_obstacle = np.zeros((R, n), dtype=bool)
@@ -133,13 +133,21 @@ def batch_contacts(w, rows, axle, phi, direction, arm, ee_pos, base_pos, obj_pos
     substeps = np.zeros(R, dtype=np.int64)
     f = readonly
     _kernel(f(index, np.int64), f(axle), f(phi), f(direction), f(arm), f(ee_pos), f(base_pos),
-            f(obj_pose), f(intact, np.bool_), f(w._fp_center), f(w._fp_half), float(w._fp_radius),
-            f(w._link_lengths), f(w._arm_radii), float(w._max_reach), f(w._obj_box_center),
-            f(w._obj_box_half), f(w._obj_radius), f(w._arm_mask, np.bool_),
-            f(w._object_mask, np.bool_), f(ob.centre), f(ob.half), f(ob.yaw), f(ob.radius),
-            f(ob.valid, np.bool_), base_obstacle, base_base, arm_obstacle, object_obstacle,
-            substeps)
+            f(obj_pose), f(intact, np.bool_), *w.contact_geometry(), base_obstacle, base_base,
+            arm_obstacle, object_obstacle, substeps)
     return BatchContacts(base_obstacle, base_base, arm_obstacle, object_obstacle, substeps)
+
+
+def contact_geometry(w) -> tuple:
+    """The static geometry arguments of the contacts kernel, from the ideal world ``w``: its
+    footprint (centre, half extents, bounding radius), arm (link lengths, part radii, max
+    reach), object boxes (centres, half extents, radii), obstacle masks and padded obstacles
+    (read-only views; the world keeps them until a reset replaces those arrays)."""
+    f, ob = readonly, w.obstacles
+    return (f(w._fp_center), f(w._fp_half), float(w._fp_radius), f(w._link_lengths),
+            f(w._arm_radii), float(w._max_reach), f(w._obj_box_center), f(w._obj_box_half),
+            f(w._obj_radius), f(w._arm_mask, np.bool_), f(w._object_mask, np.bool_),
+            f(ob.centre), f(ob.half), f(ob.yaw), f(ob.radius), f(ob.valid, np.bool_))
 
 
 @numba.njit(nogil=True)

@@ -90,7 +90,7 @@ from .heading import (
     heading_step_with_direction,
     wrap_angles,
 )
-from .ideal_contacts import PaddedObstacles
+from .ideal_contacts import PaddedObstacles, contact_geometry
 from .reach import reach_flags
 from .readout_kernel import Lazy, derive
 from .rigid_fit import transform_points
@@ -210,6 +210,7 @@ class BatchIdealWorld:
         self._env_configs = [_DEAD] * B
         self._last_placement = None  # (config, init, placement) of the last placement made
         self._out = None
+        self._geometry = None  # the contacts' static arguments, made when first needed
         self.reset_envs(np.arange(B), configs, inits)
 
     # -- episodes -----------------------------------------------------------------------------
@@ -227,6 +228,7 @@ class BatchIdealWorld:
         # rows are replaced in copies: read-outs handed out earlier never change; what an
         # env's config alone decides stays as it is where every env restarts with its config
         B = self.num_envs
+        self._geometry = None  # (the config rows and obstacles may be replaced below)
         same = all(0 <= b < B and self._env_configs[b]() is cfg
                    for b, cfg in zip(index.tolist(), configs, strict=True))
         names = _STATE_ROWS + (("grasp_points",) if self.anchor or not same else ()) + (
@@ -293,6 +295,13 @@ class BatchIdealWorld:
                                           heading_direction(self._heading[rows]))
         self._store(rows, self._derive(rows))
         return self.state()
+
+    def contact_geometry(self) -> tuple:
+        """The contacts kernel's static arguments (:func:`~.ideal_contacts.contact_geometry`),
+        made once after each reset."""
+        if self._geometry is None:
+            self._geometry = contact_geometry(self)
+        return self._geometry
 
     # -- dynamics -----------------------------------------------------------------------------
     def step(self, u_task, u_null) -> BatchState:
