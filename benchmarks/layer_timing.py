@@ -201,7 +201,7 @@ def main(argv=None) -> None:
               f"us/step: env layer +{100 * t.overhead:.0f}%")
     print("\nthe batched env's step at B = 1, us per step (one run; a wrapped call adds ~0.2 us)")
     for name, us in layer_breakdown().items():
-        print(f"  {name:<32}{us:8.1f}")
+        print(f"  {name:<38}{us:8.1f}")
 
 
 if __name__ == "__main__":
