@@ -73,23 +73,24 @@ def layer_overhead(api: str = "pettingzoo", backend: str = "ideal", steps: int =
     Each window times ``steps`` steps of an episode from step 20 after a reset (the world's
     cost depends on the episode time: ExampleA's disturbance window is at 50-55 s).
     """
-    warnings.simplefilter("ignore")  # (the start state's adjustment, shown once)
-    env, action = _env(api, backend)
-    bare = nmm_envs.make_env("example_a", num_envs=1, backend=backend)  # its world, B = 1
-    u = np.zeros((1, bare.n_agents, 2))
-    ratios, t_envs, t_worlds = [], [], []
-    try:
-        for _ in range(rounds):
-            env.reset(seed=0)
-            t_env = per_step(env.step, (action,), steps)
-            bare.reset(seed=0)  # a new world at the episode's start
-            t_world = per_step(bare.core.world.step, (u, u), steps)
-            ratios.append((t_env - t_world) / t_world)
-            t_envs.append(t_env)
-            t_worlds.append(t_world)
-    finally:
-        env.close()
-        bare.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (the start state's adjustment, shown once)
+        env, action = _env(api, backend)
+        bare = nmm_envs.make_env("example_a", num_envs=1, backend=backend)  # its world, B = 1
+        u = np.zeros((1, bare.n_agents, 2))
+        ratios, t_envs, t_worlds = [], [], []
+        try:
+            for _ in range(rounds):
+                env.reset(seed=0)
+                t_env = per_step(env.step, (action,), steps)
+                bare.reset(seed=0)  # a new world at the episode's start
+                t_world = per_step(bare.core.world.step, (u, u), steps)
+                ratios.append((t_env - t_world) / t_world)
+                t_envs.append(t_env)
+                t_worlds.append(t_world)
+        finally:
+            env.close()
+            bare.close()
     return LayerTiming(statistics.median(ratios), statistics.median(t_envs),
                        statistics.median(t_worlds))
 
@@ -139,7 +140,6 @@ def layer_breakdown(steps: int = 150, rounds: int = 20) -> dict[str, float]:
     from nmm_envs.sim.ideal_world import BatchIdealWorld
     from nmm_envs.task import step_kernel as sk
 
-    warnings.simplefilter("ignore")
     clock, seen = _Clock(), {}
     saved = [(vec_m, "as_batch_actions"), (core_m, "_apply_actions"),
              (obs_m, "_observe_served")]
@@ -169,10 +169,12 @@ def layer_breakdown(steps: int = 150, rounds: int = 20) -> dict[str, float]:
         core.observe = clock.wrap("observe", core.observe)
         action = np.zeros((1, env.n_agents, 4))
         for r in range(rounds + 1):
-            if r == 1:  # the first round warms up (compiles)
-                for key in clock.total:
-                    clock.total[key] = 0.0
-            env.reset(seed=0)
+            # round 0 warms up (compiles); a reset's own calls (its observation) are not a step's
+            kept = dict.fromkeys(clock.total, 0.0) if r == 1 else dict(clock.total)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # (the start state's adjustment, shown once)
+                env.reset(seed=0)
+            clock.total.update(kept)
             for _ in range(steps):
                 step(action)
     finally:
