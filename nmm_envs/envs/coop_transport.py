@@ -310,10 +310,10 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
             acts, shape = parts, (2,)
         else:
             shape = (4,)
-        if not all(type(x) is np.ndarray and x.shape == shape and x.dtype.kind == "f"
-                   for x in acts):
-            return None
-        out = np.concatenate(acts).astype(np.float64, copy=False).reshape(len(agents), 4)
+        for x in acts:
+            if type(x) is not np.ndarray or x.shape != shape or x.dtype.kind != "f":
+                return None
+        out = np.array(acts, dtype=np.float64).reshape(len(agents), 4)  # (n, 4) or (2 n, 2)
         return out if all_finite(out) else None
 
     def step(self, actions):

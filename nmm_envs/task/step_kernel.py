@@ -150,9 +150,11 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
     Returns
     -------
     served : tuple
-        ``(sig, phi, nodes, tangent, scales, scale_rates, following)`` of step k + 1: the served
-        pass with ``full=False`` (:func:`~.reference_kernel.served_references`) and the
-        schedule (:func:`~.reference_kernel.formation_schedule`).
+        ``(sp, nodes, tangent, ss, following)`` of step k + 1: the served pass with
+        ``full=False`` (:func:`~.reference_kernel.served_references`; ``sp`` (2, B, 2, M, n)
+        its ``sig`` and ``phi``) and the schedule
+        (:func:`~.reference_kernel.formation_schedule`; ``ss`` (2, B, M) its ``scales`` and
+        ``rates``).
     score : tuple
         ``(err, force, saturation, rows, rewards, env, collided, delivered, terminated,
         failure)`` as :func:`~.score_kernel.step_terms` names them, the formation error
@@ -190,7 +192,7 @@ def compiled_step(kind: int, advance_here: bool, sigma_k, nodes_k, tangent_k, pr
     if bad:
         raise ValueError("baseline velocity vanishes: tangent angle undefined")
     E = len(ENV_TERMS)
-    served = (sp[0], sp[1], nodes, tangent, ss[0], ss[1], ints[0])
+    served = (sp, nodes, tangent, ss, ints[0])  # (blocks: split where they are read)
     score = (agent[:_FORCE], agent[_FORCE], agent[_SAT], agent[_TERMS:], rewards, env[:E],
              collided, flags[2], flags[0], ints[1], env[E], flags[1])
     return served, score, ints[2], ended

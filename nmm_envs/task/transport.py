@@ -165,7 +165,7 @@ class TransportTask:
         self._end, self._sig_init = np.zeros((B, 2)), np.zeros((B, 2, n))
         self._no_near = np.zeros((B, self.horizon + 1), dtype=bool)
         # the references: built from the served pass when first read (``_pending``) or kept
-        self._refs = self._pending = None
+        self._refs = self._unbuilt = None
         self._nodes = None  # the served pass's nodes, where the baselines are compiled
         self._scale = None  # the current formation scale (B,)
         self.reset_envs(np.arange(B), scenarios)
@@ -256,7 +256,7 @@ class TransportTask:
         self._acc_rows, self._count_rows = self._acc_rows.copy(), self._count_rows.copy()
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
-        rows = _ALL if full or (self._refs is None and self._pending is None) else index
+        rows = _ALL if full or (self._refs is None and self._unbuilt is None) else index
         made, following, tangent, nodes = self._references(rows)
         if rows is _ALL:
             self._next_count, self._tangent, self._nodes = following, tangent, nodes
@@ -299,6 +299,26 @@ class TransportTask:
         args = self._deferred_args(self.baselines.compiled(), scales, rates)
         return UnbuiltReferences(args, put(old.sig, new.sig), put(old.phi, new.phi),
                                  self._nodes, scales, self._sigma)
+
+    @property
+    def _pending(self) -> UnbuiltReferences | None:
+        """The references not built yet (None once built). A step keeps only its served pass's
+        own output blocks ``(sp, ss)`` (:func:`~.step_kernel.compiled_step`'s: ``sig`` and
+        ``phi``, the scales and their rates); its other inputs and outputs are the
+        task's current arrays (the nodes, sigmas, rates and parameters), which only the next
+        step or reset changes, and each replaces or splices these first: they are gathered
+        here when first asked for."""
+        made = self._unbuilt
+        if type(made) is tuple:
+            (sig, phi), (scales, rates) = made
+            made = self._unbuilt = UnbuiltReferences(
+                self._deferred_args(self._compiled, scales, rates), sig, phi, self._nodes,
+                scales, self._sigma)
+        return made
+
+    @_pending.setter
+    def _pending(self, value: UnbuiltReferences | None) -> None:
+        self._unbuilt = value
 
     def _deferred_args(self, compiled, scales, rates) -> tuple:
         """The arguments of every env's served pass (:func:`served_references`, the deferred
@@ -463,12 +483,11 @@ class TransportTask:
             self._graph, np.ascontiguousarray(c.substeps, np.int64), self._acc_rows,
             self._count_rows, self.steps, max_cycles, sigma, rate)
         self.count, self.steps = self._next_count, steps  # the count: eq. 26's, as above
-        sig, phi, nodes, tangent, scales, srates, following = served
+        sp, nodes, tangent, ss, following = served
         self._sigma, self._rate = sigma, rate
         self._next_count, self._tangent, self._nodes = following, tangent, nodes
-        self._scale = scales[:, 0]
-        args = self._deferred_args(compiled, scales, srates)
-        self._refs, self._pending = None, UnbuiltReferences(args, sig, phi, nodes, scales, sigma)
+        self._scale = ss[0, :, 0]
+        self._refs, self._unbuilt = None, (sp, ss)  # (see ``_pending``)
         return self._outcome(*score[:-2], self._scale, *score[-2:], ended)
 
     def _score(self, s: BatchState, refs: References, actions, clipped,
