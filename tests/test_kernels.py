@@ -512,6 +512,8 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
                 for part in ("ee", "base", "ee_preview", "base_preview") for f in ("pos", "vel")}
         for env in envs:
             env.core.reset_envs(rows)
+            if k % 2:  # a second reset before the next step: spliced again
+                env.core.reset_envs(rows[:1])
         assert envs[0].core.task._refs is None  # unbuilt across the reset
         assert envs[1].core.task._pending is None  # built, then spliced
         _assert_same(*(env.core.observe() for env in envs))

@@ -286,7 +286,10 @@ class TransportTask:
         """The unbuilt references' arrays (``_pending``) with the envs ``rows`` replaced by
         ``new``'s (their served pass at the reset). The deferred pass's inputs are the task's
         arrays after the reset: the other envs' rows are the ones it had (every array is
-        replaced at a reset, never mutated), and the pass is row by row."""
+        replaced at a reset, never mutated), and the pass is row by row. The sigmas and
+        tangent angles take the rows in place, as the nodes do: while the references are
+        unbuilt, nothing handed out holds them (the scales are handed out: the current one is
+        the ``formation_scale`` info)."""
         old = self._pending
 
         def put(a, b):
@@ -297,8 +300,8 @@ class TransportTask:
         scales = put(old.scales, new.scales)
         rates = put(old.args[-1], new.args[-1])  # the last argument: the scale rates
         args = self._deferred_args(self.baselines.compiled(), scales, rates)
-        return UnbuiltReferences(args, put(old.sig, new.sig), put(old.phi, new.phi),
-                                 self._nodes, scales, self._sigma)
+        old.sig[rows], old.phi[rows] = new.sig, new.phi
+        return UnbuiltReferences(args, old.sig, old.phi, self._nodes, scales, self._sigma)
 
     @property
     def _pending(self) -> UnbuiltReferences | None:
