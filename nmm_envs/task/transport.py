@@ -285,11 +285,11 @@ class TransportTask:
     def _splice_pending(self, rows, new: UnbuiltReferences) -> UnbuiltReferences:
         """The unbuilt references' arrays (``_pending``) with the envs ``rows`` replaced by
         ``new``'s (their served pass at the reset). The deferred pass's inputs are the task's
-        arrays after the reset: the other envs' rows are the ones it had (every array is
-        replaced at a reset, never mutated), and the pass is row by row. The sigmas and
-        tangent angles take the rows in place, as the nodes do: while the references are
-        unbuilt, nothing handed out holds them (the scales are handed out: the current one is
-        the ``formation_scale`` info)."""
+        arrays after the reset: the other envs' rows are the ones it had (every input array
+        is replaced at a reset, never mutated), and the pass is row by row. Its outputs kept
+        here, the sigmas and tangent angles, take the rows in place, as the nodes do: while
+        the references are unbuilt, nothing handed out holds them (the scales are handed
+        out, the current one as the ``formation_scale`` info: they are replaced)."""
         old = self._pending
 
         def put(a, b):
@@ -307,10 +307,10 @@ class TransportTask:
     def _pending(self) -> UnbuiltReferences | None:
         """The references not built yet (None once built). A step keeps only its served pass's
         own output blocks ``(sp, ss)`` (:func:`~.step_kernel.compiled_step`'s: ``sig`` and
-        ``phi``, the scales and their rates); its other inputs and outputs are the
-        task's current arrays (the nodes, sigmas, rates and parameters), which only the next
-        step or reset changes, and each replaces or splices these first: they are gathered
-        here when first asked for."""
+        ``phi``, the scales and their rates); its other inputs and outputs are the task's
+        current arrays (the nodes, sigmas, rates and parameters), which only the next step
+        or reset changes, and each replaces or splices these first: they are gathered here
+        when first asked for."""
         made = self._unbuilt
         if type(made) is tuple:
             (sig, phi), (scales, rates) = made
