@@ -699,6 +699,41 @@ def test_partial_resets_place_each_start_state_as_a_fresh_world_does(team_config
     assert w.placements[1] is placed  # the same start state: placed once
 
 
+@pytest.mark.parametrize("anchor", [False, True])
+def test_an_env_restarted_alone_reads_out_as_a_fresh_world(anchor, team_config, team_init):
+    """A fixed start's read-out is made once, at the first restart of one env alone, and kept:
+    every field of a restarted env (one env, again, and two at once) equals a fresh world's
+    start, bitwise (a box touches robot 0's base there: the contacts are part of it); the other
+    envs' rows and the states handed out before stay as they were."""
+    from dataclasses import fields, replace
+
+    from nmm_envs.sim.ideal_world import BatchIdealWorld
+
+    box = BoxObstacle(tuple(team_init.base_pos[0]), (0.1, 0.1), height=0.2)
+    cfg = replace(team_config, obstacles=(box,))
+    w = BatchIdealWorld([cfg] * 4, [team_init] * 4, anchor_grasps_at_start=anchor)
+    start = BatchIdealWorld([cfg], [team_init], anchor_grasps_at_start=anchor).state()
+    assert start.contacts.base_obstacle[0, 0]
+    rng = np.random.default_rng(4)
+
+    def values(s, b):
+        out = {f.name: getattr(s, f.name)[b] for f in fields(s) if f.name != "contacts"}
+        out.update({f.name: getattr(s.contacts, f.name)[b] for f in fields(s.contacts)})
+        return out
+
+    for index in ([2], [2], [0], [1, 3], [3]):
+        s0 = w.step(*rng.uniform(-0.4, 0.4, (2, 4, 3, 2)))
+        kept = {b: {k: v.copy() for k, v in values(s0, b).items()} for b in range(4)}
+        s = w.reset_envs(index, [cfg] * len(index), [team_init] * len(index))
+        assert w._last_start.readout is not None  # (kept from the first: read from here on)
+        for b in range(4):
+            want = values(start, 0) if b in index else kept[b]
+            for name, got in values(s, b).items():
+                np.testing.assert_array_equal(got, want[name], err_msg=f"{name}, env {b}")
+            for name, got in values(s0, b).items():  # (handed out: unchanged)
+                np.testing.assert_array_equal(got, kept[b][name], err_msg=f"{name}, env {b}")
+
+
 def test_a_kept_placement_cannot_be_changed(team_config, team_init):
     """A world starts every episode of a fixed start state from the placement it kept: the
     placement's arrays are read-only (also after pickling), its adjustments a tuple, so no

@@ -533,6 +533,44 @@ def test_partial_resets_keep_unbuilt_references_equal_to_built_ones(family):
 
 
 @pytest.mark.filterwarnings("ignore:initial state adjusted")
+@pytest.mark.parametrize("family", ["example_a", "example_b"])
+def test_an_env_restarted_alone_starts_with_a_fresh_batchs_references(family):
+    """The start references of one env restarted alone are kept for its scenario and read
+    again at its next restarts (and other envs'): every field of the restarted env's
+    references and observation equals a fresh batch's at its start, bitwise; the references
+    handed out before a restart do not change."""
+    import nmm_envs
+
+    env = nmm_envs.make_env(family, num_envs=4)
+    fresh = nmm_envs.make_env(family, num_envs=1)
+    start_obs = fresh.reset(seed=0)[0][0]
+    start = fresh.core.task.references
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    parts, names = ("ee", "base", "ee_preview", "base_preview"), (
+        "sigma", "pos", "vel", "acc", "dpos_dsigma", "phi")
+    for k, b in enumerate([2, 2, 0, 3]):
+        for _ in range(30):
+            env.step(rng.uniform(-1, 1, (4, env.n_agents, 4)))
+        held = env.core.task.references
+        kept = {(p, f): getattr(getattr(held, p), f).copy() for p in parts for f in names}
+        obs = env.core.restart([b])
+        assert env.core.task._start is not None  # (kept from the first restart on)
+        got = env.core.task.references
+        for p in parts:
+            for f in names:
+                np.testing.assert_array_equal(getattr(getattr(got, p), f)[b],
+                                              getattr(getattr(start, p), f)[0],
+                                              err_msg=f"restart {k}: {p}.{f}")
+        np.testing.assert_array_equal(got.scale[b], start.scale[0])
+        np.testing.assert_array_equal(obs[b], start_obs)
+        for (p, f), v in kept.items():
+            np.testing.assert_array_equal(getattr(getattr(held, p), f), v)
+    env.close()
+    fresh.close()
+
+
+@pytest.mark.filterwarnings("ignore:initial state adjusted")
 @pytest.mark.parametrize("family", ["example_a", "example_b", "procedural"])
 def test_one_call_task_step_equals_the_step_kernel_by_kernel(family):
     """The task's step as one compiled call (``step_kernel.compiled_step``, the path of every

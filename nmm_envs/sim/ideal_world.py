@@ -84,13 +84,9 @@ from .batch_state import BatchState
 from .config import TeamInit, WorldConfig, all_finite
 from .dynamics import NominalModel
 from .geometry2d import base_footprint
-from .heading import (
-    heading_direction,
-    heading_step,
-    heading_step_with_direction,
-    wrap_angles,
-)
+from .heading import heading_direction, heading_step, heading_step_with_direction
 from .ideal_contacts import PaddedObstacles, contact_geometry
+from .ideal_start import Start
 from .reach import reach_flags
 from .readout_kernel import Lazy, derive
 from .rigid_fit import transform_points
@@ -208,7 +204,7 @@ class BatchIdealWorld:
         # the WorldConfig each env was last started with, while its caller keeps it (a weak
         # reference: a batch of drawn scenarios does not hold on to their configs)
         self._env_configs = [_DEAD] * B
-        self._last_placement = None  # (config, init, placement) of the last placement made
+        self._last_start = None  # the Start of the last placement made (ideal_start)
         self._out = None
         self._geometry = None  # the contacts' static arguments, made when first needed
         self.reset_envs(np.arange(B), configs, inits)
@@ -228,9 +224,10 @@ class BatchIdealWorld:
         # rows are replaced in copies: read-outs handed out earlier never change; what an
         # env's config alone decides stays as it is where every env restarts with its config
         B = self.num_envs
-        self._geometry = None  # (the config rows and obstacles may be replaced below)
         same = all(0 <= b < B and self._env_configs[b]() is cfg
                    for b, cfg in zip(index.tolist(), configs, strict=True))
+        if not same:
+            self._geometry = None  # (the config rows and obstacles are replaced below)
         names = _STATE_ROWS + (("grasp_points",) if self.anchor or not same else ()) + (
             () if same else _CONFIG_ROWS)
         for name in names:
@@ -252,18 +249,19 @@ class BatchIdealWorld:
                 )
             key = (id(cfg), id(init))  # envs started alike share one placement
             if key not in placed:
-                last = self._last_placement  # a fixed scenario starts every episode alike
-                if last is not None and last[0] is cfg and last[1] is init:
-                    placed[key] = last[2]
-                else:
-                    placed[key] = place_team(cfg, init, ees_on_grasp_points=False)
-                    self._last_placement = (cfg, init, placed[key])  # (frozen inputs)
-            pl = placed[key]
+                last = self._last_start  # a fixed scenario starts every episode alike
+                if last is None or not last.of(cfg, init):
+                    placement = place_team(cfg, init, ees_on_grasp_points=False)
+                    last = Start(cfg, init, placement, self._reach_sq, self._max_reach)
+                    self._last_start = last
+                placed[key] = last
+            start = placed[key]
+            pl = start.placement
             self.placements[b] = pl
             self._env_configs[b] = weakref.ref(cfg)
             self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
             self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
-            self._heading[b] = wrap_angles(pl.heading)
+            self._heading[b] = start.heading
             if self.anchor:
                 self.grasp_points[b] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
             elif not same:
@@ -277,9 +275,7 @@ class BatchIdealWorld:
             self._object_pose[b] = pl.object_pose
             self.break_force[b] = 0.0
             self.steps[b] = 0
-            dist_sq = np.sum((pl.ee_pos - pl.base_pos) ** 2, axis=1)
-            self._reach_flag[b] = (dist_sq < self._reach_sq[0]) | (dist_sq > self._reach_sq[1])
-            self.out_of_reach[b] = dist_sq > self._max_reach**2
+            self._reach_flag[b], self.out_of_reach[b] = start.reach_flag, start.out_of_reach
         if not same:
             self.obstacles.set_many(index, [cfg.obstacles for cfg in configs])
             h, valid = self.obstacles.height, self.obstacles.valid
@@ -290,10 +286,19 @@ class BatchIdealWorld:
         rows = slice(None) if len(index) == self.num_envs or self._out is None else index
         if isinstance(rows, slice):  # cos, sin (B, n, 2), elementwise: the reset rows only
             self._heading_dir = heading_direction(self._heading)
-        else:
-            self._heading_dir = _set_rows(self._heading_dir, rows,
-                                          heading_direction(self._heading[rows]))
-        self._store(rows, self._derive(rows))
+            self._store(rows, self._derive(rows))
+            return self.state()
+        # envs that restart alike with the config they had: their start's cos, sin and
+        # read-out, made at the first such restart of one env (ideal_start)
+        alike = start if same and len(placed) == 1 else None
+        self._heading_dir = _set_rows(self._heading_dir, rows, start.heading_dir if alike
+                                      else heading_direction(self._heading[rows]))
+        out = None if alike is None else alike.readout
+        if out is None:
+            out = self._derive(rows)
+            if alike is not None and len(index) == 1:
+                alike.readout = out  # (read by _store, never changed)
+        self._store(rows, out)
         return self.state()
 
     def contact_geometry(self) -> tuple:

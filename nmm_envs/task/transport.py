@@ -168,6 +168,7 @@ class TransportTask:
         self._refs = self._unbuilt = None
         self._nodes = None  # the served pass's nodes, where the baselines are compiled
         self._scale = None  # the current formation scale (B,)
+        self._start = None  # (scenario, its start's references) of one env (_start_references)
         self.reset_envs(np.arange(B), scenarios)
 
     # ------------------------------------------------------------------------------------
@@ -218,6 +219,7 @@ class TransportTask:
             self._params, self._offsets, self._graph = (
                 self._params.copy(), self._offsets.copy(), self._graph.copy())
             self._bind()
+            self._start = None
             scenarios = list(scenarios)
             if len(scenarios) != len(index):
                 raise ValueError("reset_envs needs one scenario per env index")
@@ -257,7 +259,8 @@ class TransportTask:
         self._acc_rows[:, index] = 0.0
         self._count_rows[:, index] = 0
         rows = _ALL if full or (self._refs is None and self._unbuilt is None) else index
-        made, following, tangent, nodes = self._references(rows)
+        made, following, tangent, nodes = (self._references(rows) if rows is _ALL
+                                           else self._start_references(rows))
         if rows is _ALL:
             self._next_count, self._tangent, self._nodes = following, tangent, nodes
             if nodes is None:
@@ -281,6 +284,18 @@ class TransportTask:
         new = made if nodes is None else made.build()
         self._refs, self._pending = _splice(self.references, rows, new), None
         self._scale = self._refs.scale
+
+    def _start_references(self, rows):
+        """:meth:`_references` of the envs ``rows`` at their episodes' start. That of one env
+        is kept for its scenario (read, never changed): a pure function of the scenario's
+        parameters (the start's sigmas, rates and count), which stay while the envs keep their
+        scenarios (a reset with new ones forgets it)."""
+        if len(rows) != 1:
+            return self._references(rows)
+        sc, kept = self.scenarios[int(rows[0])], self._start
+        if kept is None or kept[0] is not sc:
+            kept = self._start = (sc, self._references(rows))
+        return kept[1]
 
     def _splice_pending(self, rows, new: UnbuiltReferences) -> UnbuiltReferences:
         """The unbuilt references' arrays (``_pending``) with the envs ``rows`` replaced by
