@@ -181,7 +181,10 @@ class TransportCore:
     def reset_envs(self, index) -> None:
         """Start the envs ``index`` again (drawing from their generators); observations follow.
         ``index``: env indices in 0..B-1 (ValueError otherwise, before any env is touched)."""
-        index = self._env_index(index)
+        self._reset_envs(self._env_index(index))
+
+    def _reset_envs(self, index: np.ndarray) -> None:
+        """:meth:`reset_envs` of validated indices (:meth:`_env_index`)."""
         drawn = [self._draw(int(b)) for b in index]
         scs = [sc for sc, _ in drawn]
         configs = [self._fixed_config if sc is self.config.scenario else sc.world_config()
@@ -211,7 +214,7 @@ class TransportCore:
         observations in place (:meth:`observe` ``in_place``), for a caller that owns those
         observations (made by its step and handed out nowhere); they are returned."""
         index = self._env_index(index)
-        self.reset_envs(index)
+        self._reset_envs(index)
         return self.observe(index, in_place=True)
 
     def _env_index(self, index) -> np.ndarray:

@@ -30,7 +30,7 @@ from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 
 from ..sim.config import all_finite
-from ..task.transport import FAILURES, REWARD_TERMS, SUMMARY_KEYS
+from ..task.transport import REWARD_TERMS, SUMMARY_KEYS
 from .core import TransportCore
 from .options import check_seed, core_config
 
@@ -176,16 +176,10 @@ class BatchTransportEnv(EzPickle):
             final = np.zeros(obs.shape, obs.dtype)  # (zero pages: only its done rows are written)
             final[index] = obs[index]
             infos["final_obs"], infos["_final_obs"] = final, done
-            rows = [core.task.episode_summary(int(b), bool(outcome.delivered[b]),
-                                              int(outcome.failure[b])) for b in index]
-            summary = {}
-            for key in SUMMARY_KEYS:
-                col = np.zeros(self.num_envs)
-                vals = [r[key] for r in rows]
-                if key == "failure":
-                    vals = [FAILURES.index(v) for v in vals]
-                col[index] = vals
-                summary[key] = col
+            block = np.zeros((len(SUMMARY_KEYS), self.num_envs))  # (one row per key)
+            block[:, index] = core.task.episode_summaries(index, outcome.delivered[index],
+                                                          outcome.failure[index])
+            summary = dict(zip(SUMMARY_KEYS, block, strict=True))
             infos["episode_summary"], infos["_episode_summary"] = summary, done
             obs = core.restart(index)  # (obs: made in this step, handed out nowhere)
         return obs, outcome.rewards, terminated, truncated, infos

@@ -90,6 +90,19 @@ _SYNC_MAX, _GAP_SUM, _TO_END, _CENTROID_GAP = (
 
 _ALL = slice(None)  # the rows of every env
 
+# the rows of an episode summary (SUMMARY_KEYS) and of the accumulators they are made of
+_RMS_KEYS = [SUMMARY_KEYS.index(f"rms_{k}") for k in _SUMS]
+_RMS_ROWS = [ACC_TERMS.index(k) for k in _SUMS]
+_SATURATION, _SATURATION_ROW = (SUMMARY_KEYS.index("saturation_fraction"),
+                                ACC_TERMS.index("saturation"))
+_INT_KEYS = ("collision_steps", "collision_substeps", "steps")
+_COUNT_KEYS = [SUMMARY_KEYS.index(k) for k in _INT_KEYS[:2]]
+_COUNT, _COUNT_ROWS = ACC_COUNTS.index("count"), [ACC_COUNTS.index(k) for k in _INT_KEYS[:2]]
+_PEAK_KEYS = [SUMMARY_KEYS.index(k) for k in ("peak_internal_force", "peak_grasp_force",
+                                               "peak_abs_u")]
+_PEAK_ROWS = [ACC_TERMS.index(k) for k in ("peak_force", "peak_grasp", "peak_u")]
+_DELIVERED, _FAILURE, _STEPS = (SUMMARY_KEYS.index(k) for k in ("delivered", "failure", "steps"))
+
 
 def _whole(a):
     return a
@@ -542,25 +555,33 @@ class TransportTask:
         return StepOutcome(rewards, rows, per_agent, shared, terminated, delivered, failure,
                            truncated, any_ended)
 
-    def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
-        """Aggregates over env ``b``'s episode so far (RMS over steps and robots).
+    def episode_summaries(self, index, delivered, failure) -> np.ndarray:
+        """Aggregates over the episodes so far of the envs ``index`` (R,) (RMS over steps and
+        robots), given their ``delivered`` (R,) bool and ``failure`` (R,) int flags.
 
-        Keys ``SUMMARY_KEYS``; ``failure`` is the failure's name or None.
+        Returns a float array (len(SUMMARY_KEYS), R), rows ``SUMMARY_KEYS``: the RMS errors,
+        the saturation fraction, the collision step and substep counts, the peaks, delivered
+        (0/1), the failure's index into ``FAILURES`` and the episode's steps.
         """
-        # env b's column of the accumulators, by row name
-        acc = dict(zip(ACC_TERMS, self._acc_rows[:, b].tolist(), strict=True))
-        acc_i = dict(zip(ACC_COUNTS, self._count_rows[:, b].tolist(), strict=True))
-        k = max(acc_i["count"], 1)
-        out = {f"rms_{name}": float(np.sqrt(acc[name] / k)) for name in _SUMS}
-        out.update(
-            saturation_fraction=acc["saturation"] / k,
-            collision_steps=acc_i["collision_steps"],
-            collision_substeps=acc_i["collision_substeps"],
-            peak_internal_force=acc["peak_force"],
-            peak_grasp_force=acc["peak_grasp"],
-            peak_abs_u=acc["peak_u"],
-            delivered=bool(delivered),
-            failure=FAILURES[int(failure)],
-            steps=int(self.steps[b]),
-        )
+        index = np.asarray(index, dtype=np.int64)
+        acc, counts = self._acc_rows[:, index], self._count_rows[:, index]
+        k = np.maximum(counts[_COUNT], 1)
+        out = np.empty((len(SUMMARY_KEYS), len(index)))
+        out[_RMS_KEYS] = np.sqrt(acc[_RMS_ROWS] / k)
+        out[_SATURATION] = acc[_SATURATION_ROW] / k
+        out[_COUNT_KEYS] = counts[_COUNT_ROWS]
+        out[_PEAK_KEYS] = acc[_PEAK_ROWS]
+        out[_DELIVERED], out[_FAILURE], out[_STEPS] = delivered, failure, self.steps[index]
+        return out
+
+    def episode_summary(self, b: int, delivered: bool, failure: int) -> dict:
+        """:meth:`episode_summaries` of env ``b`` by key, as Python numbers: the counts and
+        ``steps`` ints, ``delivered`` a bool and ``failure`` the failure's name (None for
+        none)."""
+        col = self.episode_summaries([b], [delivered], [failure])[:, 0].tolist()
+        out = dict(zip(SUMMARY_KEYS, col, strict=True))
+        for key in _INT_KEYS:
+            out[key] = int(out[key])
+        out["delivered"] = bool(out["delivered"])
+        out["failure"] = FAILURES[int(out["failure"])]
         return out
