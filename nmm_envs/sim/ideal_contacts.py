@@ -72,19 +72,22 @@ class PaddedObstacles:
         if len(index) != len(obstacles):
             raise ValueError("set_many needs one tuple of obstacles per env index")
         self._grow(max((len(o) for o in obstacles), default=0))
-        for name in ("centre", "half", "yaw", "height", "radius", "valid"):
+        names = ("centre", "half", "yaw", "height", "radius", "valid")
+        for name in names:
             setattr(self, name, getattr(self, name).copy())
-        for b, obs in zip(index, obstacles, strict=True):
-            self.centre[b], self.half[b] = _FAR, 1.0
-            self.yaw[b] = self.height[b] = self.radius[b] = 0.0
-            self.valid[b] = False
+        groups = {}  # the envs of each tuple of obstacles, written together (an env listed
+        for b, obs in dict(zip(index, obstacles, strict=True)).items():  # twice: its last)
+            groups.setdefault(id(obs), (obs, []))[1].append(b)
+        K = self.K
+        for obs, envs in groups.values():
+            row = (np.full((K, 2), _FAR), np.ones((K, 2)), np.zeros(K), np.zeros(K), np.zeros(K),
+                   np.zeros(K, dtype=bool))
             for j, o in enumerate(obs):
-                self.centre[b, j] = o.center
-                self.half[b, j] = o.half_extents
-                self.yaw[b, j] = o.yaw
-                self.height[b, j] = o.height
-                self.radius[b, j] = math.hypot(*o.half_extents)
-                self.valid[b, j] = True
+                row[0][j], row[1][j], row[2][j] = o.center, o.half_extents, o.yaw
+                row[3][j], row[4][j], row[5][j] = o.height, math.hypot(*o.half_extents), True
+            rows = np.array(envs)
+            for name, value in zip(names, row, strict=True):
+                getattr(self, name)[rows] = value
 
 
 def readonly(a, dtype=float) -> np.ndarray:

@@ -233,20 +233,22 @@ class BatchIdealWorld:
         for name in names:
             setattr(self, name, getattr(self, name).copy())
         rp = self.config.robot
-        placed = {}
-        for b, cfg, init in zip(index, configs, inits, strict=True):
+        placed, keys, checked = {}, [], set()
+        for b, cfg, init in zip(index.tolist(), configs, inits, strict=True):
             if not 0 <= b < self.num_envs:
                 raise ValueError(f"env index {b} out of range 0..{self.num_envs - 1}")
             if not isinstance(cfg, WorldConfig):
                 raise TypeError(f"config of env {b} must be a WorldConfig")
             if not isinstance(init, TeamInit):
                 raise TypeError(f"init of env {b} must be a TeamInit, got {type(init).__name__}")
-            if _shared_key(cfg) != self._key:
-                raise ValueError(
-                    f"env {b}: its WorldConfig differs from the batch's in what all envs must "
-                    "share (robot, team size, control period, physics rate, grasp stiffness "
-                    "and limit, ideal_grasp_breaks, disturbance)"
-                )
+            if id(cfg) not in checked:
+                if _shared_key(cfg) != self._key:
+                    raise ValueError(
+                        f"env {b}: its WorldConfig differs from the batch's in what all envs "
+                        "must share (robot, team size, control period, physics rate, grasp "
+                        "stiffness and limit, ideal_grasp_breaks, disturbance)"
+                    )
+                checked.add(id(cfg))
             key = (id(cfg), id(init))  # envs started alike share one placement
             if key not in placed:
                 last = self._last_start  # a fixed scenario starts every episode alike
@@ -255,27 +257,18 @@ class BatchIdealWorld:
                     last = Start(cfg, init, placement, self._reach_sq, self._max_reach)
                     self._last_start = last
                 placed[key] = last
-            start = placed[key]
-            pl = start.placement
-            self.placements[b] = pl
+            keys.append(key)
+            self.placements[b] = placed[key].placement
             self._env_configs[b] = weakref.ref(cfg)
-            self._ee_pos[b], self._ee_vel[b] = pl.ee_pos, pl.ee_vel
-            self._base_pos[b], self._base_vel[b] = pl.base_pos, pl.base_vel
-            self._heading[b] = start.heading
-            if self.anchor:
-                self.grasp_points[b] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
-            elif not same:
-                self.grasp_points[b] = cfg.obj.grasp_points
-            if not same:
-                self._weight_share[b] = cfg.obj.mass * _GRAVITY / self.n_robots
-                self._obj_box_center[b] = cfg.obj.box_center
-                self._obj_box_half[b] = cfg.obj.box_half_extents
-                self._obj_radius[b] = float(np.hypot(*cfg.obj.box_half_extents))
-            self._intact[b] = True
-            self._object_pose[b] = pl.object_pose
-            self.break_force[b] = 0.0
-            self.steps[b] = 0
-            self._reach_flag[b], self.out_of_reach[b] = start.reach_flag, start.out_of_reach
+        groups = {}  # the envs of each start, written together (an env listed twice: its last)
+        for b, key in dict(zip(index.tolist(), keys, strict=True)).items():
+            groups.setdefault(key, []).append(b)
+        for key, envs in groups.items():
+            start, rows_of = placed[key], np.array(envs)
+            self._start_rows(rows_of, start, same)
+        self._intact[index] = True
+        self.break_force[index] = 0.0
+        self.steps[index] = 0
         if not same:
             self.obstacles.set_many(index, [cfg.obstacles for cfg in configs])
             h, valid = self.obstacles.height, self.obstacles.valid
@@ -300,6 +293,26 @@ class BatchIdealWorld:
                 alike.readout = out  # (read by _store, never changed)
         self._store(rows, out)
         return self.state()
+
+    def _start_rows(self, rows: np.ndarray, start: Start, same: bool) -> None:
+        """Write the start ``start`` into the (already copied) rows ``rows`` of the state, and
+        of what its config decides unless every env keeps its config (``same``)."""
+        pl, cfg = start.placement, start.config
+        self._ee_pos[rows], self._ee_vel[rows] = pl.ee_pos, pl.ee_vel
+        self._base_pos[rows], self._base_vel[rows] = pl.base_pos, pl.base_vel
+        self._heading[rows] = start.heading
+        if self.anchor:
+            self.grasp_points[rows] = transform_points(_inverse(pl.object_pose), pl.ee_pos)
+        elif not same:
+            self.grasp_points[rows] = cfg.obj.grasp_points
+        if not same:
+            half = cfg.obj.box_half_extents
+            self._weight_share[rows] = cfg.obj.mass * _GRAVITY / self.n_robots
+            self._obj_box_center[rows] = cfg.obj.box_center
+            self._obj_box_half[rows] = half
+            self._obj_radius[rows] = float(np.hypot(*half))
+        self._object_pose[rows] = pl.object_pose
+        self._reach_flag[rows], self.out_of_reach[rows] = start.reach_flag, start.out_of_reach
 
     def contact_geometry(self) -> tuple:
         """The contacts kernel's static arguments (:func:`~.ideal_contacts.contact_geometry`),
