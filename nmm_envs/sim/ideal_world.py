@@ -283,7 +283,7 @@ class BatchIdealWorld:
             return self.state()
         # envs that restart alike with the config they had: their start's cos, sin and
         # read-out, made at the first such restart of one env (ideal_start)
-        alike = start if same and len(placed) == 1 else None
+        alike = next(iter(placed.values())) if same and len(placed) == 1 else None
         self._heading_dir = _set_rows(self._heading_dir, rows, start.heading_dir if alike
                                       else heading_direction(self._heading[rows]))
         out = None if alike is None else alike.readout

@@ -95,9 +95,10 @@ _RMS_KEYS = [SUMMARY_KEYS.index(f"rms_{k}") for k in _SUMS]
 _RMS_ROWS = [ACC_TERMS.index(k) for k in _SUMS]
 _SATURATION, _SATURATION_ROW = (SUMMARY_KEYS.index("saturation_fraction"),
                                 ACC_TERMS.index("saturation"))
-_INT_KEYS = ("collision_steps", "collision_substeps", "steps")
-_COUNT_KEYS = [SUMMARY_KEYS.index(k) for k in _INT_KEYS[:2]]
-_COUNT, _COUNT_ROWS = ACC_COUNTS.index("count"), [ACC_COUNTS.index(k) for k in _INT_KEYS[:2]]
+_COUNTED = ("collision_steps", "collision_substeps")  # (the same names in ACC_COUNTS)
+_INT_KEYS = _COUNTED + ("steps",)
+_COUNT_KEYS = [SUMMARY_KEYS.index(k) for k in _COUNTED]
+_COUNT, _COUNT_ROWS = ACC_COUNTS.index("count"), [ACC_COUNTS.index(k) for k in _COUNTED]
 _PEAK_KEYS = [SUMMARY_KEYS.index(k) for k in ("peak_internal_force", "peak_grasp_force",
                                                "peak_abs_u")]
 _PEAK_ROWS = [ACC_TERMS.index(k) for k in ("peak_force", "peak_grasp", "peak_u")]
@@ -327,7 +328,7 @@ class TransportTask:
 
         scales = put(old.scales, new.scales)
         rates = put(old.args[-1], new.args[-1])  # the last argument: the scale rates
-        args = self._deferred_args(self.baselines.compiled(), scales, rates)
+        args = self._deferred_args(self._compiled, scales, rates)
         old.sig[rows], old.phi[rows] = new.sig, new.phi
         return UnbuiltReferences(args, old.sig, old.phi, self._nodes, scales, self._sigma)
 
