@@ -248,17 +248,20 @@ class TransportCore:
                                                 task.adjacency, clock, rows, out)
         return self.obs
 
-    def step(self, raw: np.ndarray):
-        """Advance every env with validated actions (B, n, 4); (outcome, truncated, clipped).
-        A NaN or inf action (which the env APIs refuse first, naming the agent) raises
-        ValueError here before the world moves."""
+    def step(self, raw: np.ndarray, agents=None):
+        """Advance every env with actions (B, n, 4) of a real float dtype (shape and dtype
+        checked by the caller); (outcome, truncated, clipped). A NaN or inf action raises
+        ValueError before the world moves, naming the first such env index and agent (its id
+        in ``agents``, a list of n names, and its values; else its index)."""
         B, n = raw.shape[:2]
         applied, clipped = np.empty((B, n, 4)), np.empty((B, n), dtype=np.int64)
         u_task, u_null = np.empty((B, n, 2)), np.empty((B, n, 2))
-        bad = _apply_actions(np.ascontiguousarray(raw, dtype=np.float64), self._u_max, applied,
-                             clipped, u_task, u_null)
-        if bad >= 0:  # (the env APIs name the agent first; this guards the world's commands)
-            raise ValueError(f"actions contain NaN or inf in env {bad // n}, agent {bad % n}")
+        raw = np.ascontiguousarray(raw, dtype=np.float64)
+        bad = _apply_actions(raw, self._u_max, applied, clipped, u_task, u_null)
+        if bad >= 0:  # (one pass checks and clips: the world steps its commands unchecked)
+            b, i = divmod(bad, n)
+            agent = i if agents is None else f"{agents[i]!r}: {raw[b, i].tolist()}"
+            raise ValueError(f"actions contain NaN or inf in env {b}, agent {agent}")
         prev = self.state
         self.state = self.world.step_unchecked(u_task, u_null)  # finite, checked above
         outcome = self.task.advance(prev, self.state, applied, clipped, self._max_cycles)

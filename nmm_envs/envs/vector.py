@@ -29,7 +29,6 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 
-from ..sim.config import all_finite
 from ..task.transport import REWARD_TERMS, SUMMARY_KEYS
 from .core import TransportCore
 from .options import check_seed, core_config
@@ -40,13 +39,18 @@ _REAL = (np.floating, np.integer)
 
 
 def as_batch_actions(actions, B: int, agents: list[str]) -> np.ndarray:
-    """Validate a batch of actions into a float array (B, n, 4).
+    """A batch of actions as a real float array (B, n, 4), its type and shape validated.
 
     ``actions`` is an array (B, n, 4) or a dict ``{agent: (B, 4)}`` naming every agent.
     Raises ``TypeError`` for non-numeric input (strings, bools, objects, complex) and
-    ``ValueError`` naming the env index and agent for a wrong shape or a NaN/inf entry.
+    ``ValueError`` naming the agent for a wrong shape. NaN and inf entries pass here: the
+    core's step refuses them (:meth:`~.core.TransportCore.step`, naming the env index and
+    agent) in the pass that clips the actions, before the world moves.
     """
     n = len(agents)
+    if type(actions) is np.ndarray and actions.shape == (B, n, 4) and (
+            actions.dtype.kind == "f"):  # the common case: nothing to convert here
+        return actions
     if isinstance(actions, dict):
         unknown = [a for a in actions if a not in agents]
         if unknown:
@@ -64,10 +68,6 @@ def as_batch_actions(actions, B: int, agents: list[str]) -> np.ndarray:
         if arr.shape != (B, n, 4):
             raise ValueError(f"actions must have shape ({B}, {n}, 4) (envs, agents, 4), "
                              f"got {arr.shape}")
-    if not all_finite(arr):
-        b, i = (int(x[0]) for x in np.nonzero(~np.isfinite(arr).all(axis=2)))
-        raise ValueError(f"actions contain NaN or inf in env {b}, agent {agents[i]!r}: "
-                         f"{arr[b, i].tolist()}")
     return arr
 
 
@@ -162,12 +162,13 @@ class BatchTransportEnv(EzPickle):
             raise RuntimeError("call reset() before step()")
         raw = as_batch_actions(actions, self.num_envs, self.agents)
         core = self.core
-        outcome, truncated, clipped = core.step(raw)
+        outcome, truncated, clipped = core.step(raw, self.agents)
         obs = core.observe()
         terminated = outcome.terminated
         infos = dict(outcome.per_agent)
         infos.update(outcome.shared)
-        infos["reward_terms"] = dict(zip(REWARD_TERMS, outcome.reward_terms, strict=True))
+        terms = outcome.reward_terms
+        infos["reward_terms"] = {key: terms[k] for k, key in enumerate(REWARD_TERMS)}
         infos["clipped"] = clipped
         infos["delivered"], infos["failure"] = outcome.delivered, outcome.failure
         if core.any_ended:
