@@ -151,6 +151,38 @@ def test_dict_action_names_agent_and_part():
     e.close()
 
 
+@pytest.mark.parametrize("fmt", ["flat", "dict"])
+@pytest.mark.parametrize("value", [math.nan, -math.inf])
+def test_a_nonfinite_float_array_action_names_the_agent_and_moves_nothing(fmt, value):
+    """NaN / inf in float ndarrays (the parse's common case, checked in the core's clipping
+    pass): the error names the agent (and the part) as the entry-by-entry check does, and the
+    env is where it was: same state, same step count, and the next valid step runs."""
+    e = make(action_format=fmt)
+    e.reset(seed=0)
+    e.step(_zeros(e, fmt, np.float32))
+    state, steps = e.core.state, e.core.cycles.copy()
+    acts = _zeros(e, fmt, np.float32)
+    if fmt == "flat":
+        acts["nmm_1"][2] = value
+        match = r"action of nmm_1 contains NaN or inf"
+    else:
+        acts["nmm_1"]["null"][0] = value
+        match = r"action\['nmm_1'\]\['null'\] contains NaN or inf"
+    with pytest.raises(ValueError, match=match):
+        e.step(acts)
+    assert e.core.state is state and np.array_equal(e.core.cycles, steps)
+    obs, *_ = e.step(_zeros(e, fmt, np.float64))
+    assert np.array_equal(e.core.cycles, steps + 1)
+    assert all(np.isfinite(o).all() for o in obs.values())
+    e.close()
+
+
+def _zeros(e, fmt, dtype):
+    if fmt == "flat":
+        return {a: np.zeros(4, dtype) for a in e.agents}
+    return {a: {"task": np.zeros(2, dtype), "null": np.zeros(2, dtype)} for a in e.agents}
+
+
 def test_integer_and_float32_actions_work(env):
     acts = {a: np.array([1, 0, -1, 0]) for a in env.agents}
     acts["nmm_1"] = np.float32([0.5, 0.5, 0.5, 0.5])

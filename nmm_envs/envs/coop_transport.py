@@ -9,11 +9,10 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from ..sim.config import all_finite
 from ..task.library import SCENARIOS, resolve_scenario
 from ..task.transport import PER_AGENT_METRICS, REWARD_TERMS, SHARED_METRICS, with_scale_matrix
 from .backends import BACKENDS
-from .core import TransportCore
+from .core import NonFiniteActions, TransportCore
 from .options import (
     ACTION_FORMATS,
     check_choice,
@@ -256,9 +255,12 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         return {a: self._obs[i] for i, a in enumerate(self.agents)}
 
     def _parse_actions(self, actions) -> np.ndarray:
+        """The actions (n, 4) of a real float dtype, checked (NaN and inf: see ``step``)."""
         fast = self._plain_actions(actions)
-        if fast is not None:
-            return fast
+        return self._checked_actions(actions) if fast is None else fast
+
+    def _checked_actions(self, actions) -> np.ndarray:
+        """The actions (n, 4), float64, checked entry by entry (an error names the agent)."""
         if not isinstance(actions, Mapping):
             raise ValueError(
                 f"actions must be a dict keyed by agent id, got {type(actions).__name__}"
@@ -288,8 +290,10 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
 
     def _plain_actions(self, actions) -> np.ndarray | None:
         """The common case without per-entry checks: a dict naming every live agent once, each
-        action a float ndarray of the action format's shape(s), all finite; None otherwise
-        (:meth:`_parse_actions` then checks entry by entry and names what is wrong)."""
+        action a float ndarray of the action format's shape(s); None otherwise
+        (:meth:`_checked_actions` then checks entry by entry and names what is wrong). NaN and
+        inf pass here: the core's step refuses them before the world moves, and ``step`` then
+        names the agent as the entry-by-entry check does."""
         agents = self.agents
         if type(actions) is not dict or len(actions) != len(agents) or len(agents) != len(
             self.possible_agents
@@ -313,8 +317,7 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         for x in acts:
             if type(x) is not np.ndarray or x.shape != shape or x.dtype.kind != "f":
                 return None
-        out = np.array(acts, dtype=np.float64).reshape(len(agents), 4)  # (n, 4) or (2 n, 2)
-        return out if all_finite(out) else None
+        return np.array(acts).reshape(len(agents), 4)  # (n, 4) or (2 n, 2); float64 in the core
 
     def step(self, actions):
         if self._finished:
@@ -323,7 +326,11 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
                 else "the episode has ended (or reset() was never called); call reset() first"
             )
         raw = self._parse_actions(actions)
-        outcome, truncated, clipped = self.core.step(raw[None])
+        try:
+            outcome, truncated, clipped = self.core.step(raw[None])
+        except NonFiniteActions:  # (the common case's parse leaves NaN and inf to the core)
+            self._checked_actions(actions)  # raises, naming the agent entry by entry
+            raise
         self._obs = self.core.observe()[0]
         terminated, truncated = bool(outcome.terminated[0]), bool(truncated[0])
         agents = self.agents

@@ -28,7 +28,11 @@ from ..task.transport import TransportTask
 from .backends import get_backend
 from .observation import ObservationLayout
 
-__all__ = ["CoreConfig", "TransportCore", "check_int"]
+__all__ = ["CoreConfig", "NonFiniteActions", "TransportCore", "check_int"]
+
+
+class NonFiniteActions(ValueError):
+    """:meth:`TransportCore.step`'s refusal of a NaN or inf action (before the world moves)."""
 
 
 @numba.njit(nogil=True)
@@ -251,8 +255,9 @@ class TransportCore:
     def step(self, raw: np.ndarray, agents=None):
         """Advance every env with actions (B, n, 4) of a real float dtype (shape and dtype
         checked by the caller); (outcome, truncated, clipped). A NaN or inf action raises
-        ValueError before the world moves, naming the first such env index and agent (its id
-        in ``agents``, a list of n names, and its values; else its index)."""
+        :class:`NonFiniteActions` (a ValueError) before the world moves, naming the first such
+        env index and agent (its id in ``agents``, a list of n names, and its values; else its
+        index)."""
         B, n = raw.shape[:2]
         applied, clipped = np.empty((B, n, 4)), np.empty((B, n), dtype=np.int64)
         u_task, u_null = np.empty((B, n, 2)), np.empty((B, n, 2))
@@ -261,7 +266,7 @@ class TransportCore:
         if bad >= 0:  # (one pass checks and clips: the world steps its commands unchecked)
             b, i = divmod(bad, n)
             agent = i if agents is None else f"{agents[i]!r}: {raw[b, i].tolist()}"
-            raise ValueError(f"actions contain NaN or inf in env {b}, agent {agent}")
+            raise NonFiniteActions(f"actions contain NaN or inf in env {b}, agent {agent}")
         prev = self.state
         self.state = self.world.step_unchecked(u_task, u_null)  # finite, checked above
         outcome = self.task.advance(prev, self.state, applied, clipped, self._max_cycles)
