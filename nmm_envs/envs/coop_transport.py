@@ -28,6 +28,7 @@ _INFO_PER_AGENT = tuple(k for k in PER_AGENT_METRICS if k != "saturation")
 _INFO_SHARED = tuple(k for k in SHARED_METRICS if k != "object_centroid_gap")
 _INFO_KEYS = ("reward_terms", "clipped", *_INFO_PER_AGENT, *_INFO_SHARED, "delivered", "failure")
 """An agent's step info, in order (``episode_summary`` added at the episode's end)."""
+_OWN_KEYS = _INFO_KEYS[: 2 + len(_INFO_PER_AGENT)]  # (the agent's own values, then the shared)
 
 
 class CoopTransportEnv(ParallelEnv, EzPickle):
@@ -343,14 +344,13 @@ class CoopTransportEnv(ParallelEnv, EzPickle):
         shared = {k: float(sh[k][0]) for k in _INFO_SHARED}
         shared["delivered"], shared["failure"] = delivered, failure
         pa = outcome.per_agent
-        per_agent = zip(*[pa[key][0].tolist() for key in _INFO_PER_AGENT], strict=True)
+        rows = [pa[key][0].tolist() for key in _INFO_PER_AGENT]  # n values each
         term_rows = outcome.reward_terms[:, 0].T.tolist()  # (n, terms)
-        infos = {}  # each agent's keys in _INFO_KEYS order
-        for a, terms_i, clipped_i, values in zip(agents, term_rows, clipped[0].tolist(),
-                                                 per_agent, strict=True):
-            info = {"reward_terms": dict(zip(REWARD_TERMS, terms_i, strict=True)),
-                    "clipped": clipped_i}
-            info.update(zip(_INFO_PER_AGENT, values, strict=True))
+        terms_of = [dict(zip(REWARD_TERMS, r, strict=True)) for r in term_rows]
+        infos = {}  # each agent's keys in _INFO_KEYS order (its own, then the shared)
+        for a, own in zip(agents, zip(terms_of, clipped[0].tolist(), *rows, strict=True),
+                          strict=True):
+            info = dict(zip(_OWN_KEYS, own, strict=True))
             info.update(shared)
             infos[a] = info
         if terminated or truncated:
